@@ -1,0 +1,1 @@
+"""HTTP layer of the design service (FastAPI): schemas, routes, jobs and the result store."""

@@ -1,0 +1,1 @@
+"""The design engine: initial filters, the iterative convex optimizer, metrics and certificates."""

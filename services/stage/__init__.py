@@ -1,0 +1,1 @@
+"""The simulated stage: reference model, FMU build, controllers and the HIL loop."""
