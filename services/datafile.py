@@ -1,0 +1,207 @@
+"""Shared validation and file-format plumbing for the FRD and spectra containers.
+
+Both containers store one frequency grid (Hz) and one complex array whose last two axes are
+named channels. They are saved as ``.npz`` (the keys of ARCHITECTURE.md), MATLAB ``.mat``
+(the same variable names) or CSV (a header row naming every column, see ``write_csv``).
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import scipy.io
+
+from services.axes import AXES
+
+FORMATS = (".npz", ".mat", ".csv")
+
+
+class DataError(ValueError):
+    """Invalid FRD / spectra data; the message names the source, the key and the offending index."""
+
+
+def check_frequency_grid(freq_hz: np.ndarray, source: str, key: str = "freq_hz") -> np.ndarray:
+    """Return ``freq_hz`` as a read-only float64 (n_f,) array, or raise naming the first bad index."""
+    freq = np.asarray(freq_hz)
+    if freq.ndim != 1:
+        raise DataError(f"{source}: '{key}' must be 1-D (n_f,), got shape {freq.shape}")
+    if freq.size == 0:
+        raise DataError(f"{source}: '{key}' is empty")
+    if not np.issubdtype(freq.dtype, np.number) or np.iscomplexobj(freq):
+        raise DataError(f"{source}: '{key}' must be real numbers, got dtype {freq.dtype}")
+    freq = freq.astype(np.float64)
+    bad = np.flatnonzero(~np.isfinite(freq))
+    if bad.size:
+        raise DataError(f"{source}: '{key}' is not finite at index {bad[0]} (value {freq[bad[0]]})")
+    if freq[0] < 0.0:
+        raise DataError(f"{source}: '{key}' is negative at index 0 (value {freq[0]})")
+    step = np.diff(freq)
+    dup = np.flatnonzero(step == 0.0)
+    if dup.size:
+        raise DataError(
+            f"{source}: '{key}' has a duplicate frequency {freq[dup[0]]} Hz at index {dup[0] + 1}"
+        )
+    dec = np.flatnonzero(step < 0.0)
+    if dec.size:
+        i = dec[0] + 1
+        raise DataError(
+            f"{source}: '{key}' is not increasing at index {i} ({freq[i - 1]} Hz then {freq[i]} Hz)"
+        )
+    freq.setflags(write=False)
+    return freq
+
+
+def check_names(names: Sequence[str], source: str, key: str, *, axes_only: bool = True) -> tuple[str, ...]:
+    """Return channel names as a tuple; refuse duplicates and (if ``axes_only``) names not in AXES."""
+    if isinstance(names, str):
+        raise DataError(f"{source}: '{key}' must be a list of names, got the string {names!r}")
+    out = tuple(str(n).strip() for n in np.asarray(names, dtype=object).ravel())
+    seen: dict[str, int] = {}
+    for i, name in enumerate(out):
+        if name in seen:
+            raise DataError(
+                f"{source}: '{key}' has duplicate name {name!r} at index {i} (first at {seen[name]})"
+            )
+        seen[name] = i
+        if axes_only and name not in AXES:
+            raise DataError(f"{source}: '{key}' has unknown axis name {name!r} at index {i}; known: {AXES}")
+        if not name:
+            raise DataError(f"{source}: '{key}' has an empty name at index {i}")
+    return out
+
+
+def check_complex_array(
+    values: np.ndarray, source: str, key: str, shape: tuple[int, int, int], dims: str
+) -> np.ndarray:
+    """Return a read-only complex128 copy of ``values`` with exactly ``shape``; refuse NaN/Inf."""
+    arr = np.asarray(values)
+    if arr.ndim != 3:
+        raise DataError(f"{source}: '{key}' must be 3-D {dims}, got shape {arr.shape}")
+    if arr.shape != shape:
+        raise DataError(f"{source}: '{key}' has shape {arr.shape}, expected {dims} = {shape}")
+    if not np.issubdtype(arr.dtype, np.number):
+        raise DataError(f"{source}: '{key}' must be numeric, got dtype {arr.dtype}")
+    arr = np.array(arr, dtype=np.complex128)
+    bad = np.argwhere(~np.isfinite(arr))
+    if bad.size:
+        idx = tuple(int(i) for i in bad[0])
+        raise DataError(f"{source}: '{key}' is not finite (NaN/Inf) at index {idx} (value {arr[idx]})")
+    arr.setflags(write=False)
+    return arr
+
+
+def suffix_of(path: Path) -> str:
+    """Return the lower-case file suffix, refusing unknown formats."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in FORMATS:
+        raise DataError(f"{path}: unknown format {suffix!r}; use one of {FORMATS}")
+    return suffix
+
+
+def read_arrays(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
+    """Read ``keys`` from a ``.npz`` or ``.mat`` file; raise naming the missing key."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    suffix = suffix_of(path)
+    if suffix == ".npz":
+        with np.load(path, allow_pickle=False) as data:
+            raw = {k: data[k] for k in data.files}
+    else:
+        raw = {k: v for k, v in scipy.io.loadmat(path, squeeze_me=True).items() if not k.startswith("__")}
+    missing = [k for k in keys if k not in raw]
+    if missing:
+        raise DataError(f"{path}: missing key {missing[0]!r} (found {sorted(raw)})")
+    return {k: raw[k] for k in keys}
+
+
+def names_from_mat(value: np.ndarray) -> list[str]:
+    """MATLAB cell arrays / char matrices of names -> list of str."""
+    arr = np.atleast_1d(np.asarray(value, dtype=object))
+    return [str(v).strip() for v in arr.ravel()]
+
+
+def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write arrays to ``.npz`` or ``.mat`` atomically (temp file, then rename)."""
+    path = Path(path)
+    suffix = suffix_of(path)
+    tmp = path.with_name(f".{path.name}.tmp{suffix}")
+    if suffix == ".npz":
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+    else:
+        mat = {k: (np.array(v, dtype=object) if v.dtype.kind == "U" else v) for k, v in arrays.items()}
+        scipy.io.savemat(tmp, mat, do_compression=True)
+    tmp.replace(path)
+
+
+def write_csv(
+    path: Path, freq_hz: np.ndarray, values: np.ndarray, rows: Sequence[str], cols: Sequence[str], sep: str
+) -> None:
+    """Write CSV: column ``freq_hz``, then ``<row><sep><col>:re`` and ``...:im`` per channel pair.
+
+    Channel pairs are ordered row-major (rows outer, columns inner); ``values`` is (n_f, n_rows, n_cols).
+    """
+    header = ["freq_hz"]
+    for r in rows:
+        for c in cols:
+            header += [f"{r}{sep}{c}:re", f"{r}{sep}{c}:im"]
+    flat = values.reshape(values.shape[0], -1)
+    table = np.empty((values.shape[0], 1 + 2 * flat.shape[1]))
+    table[:, 0] = freq_hz
+    table[:, 1::2] = flat.real
+    table[:, 2::2] = flat.imag
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        writer.writerows([repr(float(v)) for v in row] for row in table)
+    tmp.replace(path)
+
+
+def read_csv(path: Path, sep: str) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], tuple[str, ...]]:
+    """Read the CSV written by ``write_csv``: returns (freq_hz, values (n_f, n_rows, n_cols), rows, cols)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise DataError(f"{path}: empty CSV file") from None
+        body = [row for row in reader if row]
+    if not header or header[0] != "freq_hz":
+        raise DataError(f"{path}: first CSV column must be 'freq_hz', got {header[:1]}")
+    if len(header) < 3 or (len(header) - 1) % 2:
+        raise DataError(f"{path}: expected freq_hz then re/im column pairs, got {len(header)} columns")
+    pairs: list[tuple[str, str]] = []
+    for j in range(1, len(header), 2):
+        re_name, im_name = header[j], header[j + 1]
+        if not (re_name.endswith(":re") and im_name == re_name[:-3] + ":im"):
+            raise DataError(
+                f"{path}: CSV columns {j} and {j + 1} must be '<channel>:re', '<channel>:im', "
+                f"got {re_name!r}, {im_name!r}"
+            )
+        channel = re_name[:-3]
+        if sep not in channel:
+            raise DataError(f"{path}: CSV column {j} {channel!r} must be '<row>{sep}<column>'")
+        row, col = channel.split(sep, 1)
+        pairs.append((row, col))
+    rows = tuple(dict.fromkeys(p[0] for p in pairs))
+    cols = tuple(dict.fromkeys(p[1] for p in pairs))
+    expected = [(r, c) for r in rows for c in cols]
+    if pairs != expected:
+        raise DataError(f"{path}: CSV channel columns must be row-major over {rows} x {cols}")
+    try:
+        table = np.array([[float(v) for v in row] for row in body], dtype=np.float64)
+    except ValueError as exc:
+        raise DataError(f"{path}: non-numeric CSV value ({exc})") from None
+    if table.ndim != 2 or table.shape[1] != len(header):
+        raise DataError(f"{path}: every CSV row must have {len(header)} values")
+    values = (table[:, 1::2] + 1j * table[:, 2::2]).reshape(len(body), len(rows), len(cols))
+    return table[:, 0], values, rows, cols

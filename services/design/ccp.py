@@ -1,0 +1,424 @@
+"""The iterative convex optimization of the journal paper (Algorithm 1): the concave-convex
+procedure (CCP), each step a linear program (plus cones for the optional lower bound).
+
+Decision variables: the numerator coefficients ``rho`` of every designed axis, stacked axis after
+axis as ``[rho1_1, rho2_1, rho1_2, ...]`` (``services.filters`` ordering). With ``phi_j`` the
+resonant basis of axis ``j``, ``F_j = 1 + phi_j @ rho_j``, and on the objective grid
+
+    X(rho) = D^+ (I + G F(rho)) W = X0 + A1 * (F(rho) - 1)      (column j scaled by F_j - 1)
+
+with ``X0 = D^+ (I + G) W`` and ``A1 = D^+ G W`` (n_f, n_e, n_y): affine in ``rho``.
+
+Objectives (maximized over the design band):
+
+- ``frobenius`` (journal 19-21a): ``min_f ||X(f)||_F^2``; tangent lower bound
+  ``||X||_F^2 >= 2 Re<X_k, X> - ||X_k||_F^2``;
+- ``row-l1`` (conference 13, 23): ``min_{f, e} ||X(f)[e, :]||_1``; tangent lower bound
+  ``|x| >= Re(conj(x_k)/|x_k| x)`` per entry.
+
+Constraints per designed axis ``j``, on the whole FRD band of every FRD (robust design), with
+``z = 1 + G_jj F_j``:
+
+- gain (journal 11, 22-23): ``|z| >= |w_s|``; tangent ``Re(conj(z_k)/|z_k| z) >= |w_s|`` (inner);
+- phase (journal 12), exactly: ``Re(conj(1 + G_jj) z) >= 0``;
+- optional (conference 15, 28): ``|z| <= |w_u|`` below the sensitivity peak: a second-order cone.
+
+Every inner approximation keeps each LP solution feasible for the true constraints, so the
+objective increases monotonically from the first feasible iterate on. Variables are scaled by the
+peak magnitude of their basis column and every row is normalized (the raw LP spans ~7 decades).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.design.lp import ConeBlock, RowBlock, SubproblemError, WorkingSet, solve_subproblem
+
+_BOX = 1e4  # |rho_scaled| bound: keeps a working-set LP bounded; far outside any useful filter
+_MARGIN = 1e-7  # strict margin on normalized linear rows, so solver tolerance never violates them
+
+
+def _cmv(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Complex matrix times real vector. Not ``@``: mixed complex/real has no BLAS path, and
+    OpenBLAS's threaded zgemv is pathologically slow on a loaded 2-core machine."""
+    return np.einsum("ij,j->i", M, x)
+
+
+@dataclass(frozen=True)
+class DesignedAxis:
+    """One designed axis: its index in the loop and its fixed resonance frequencies/dampings."""
+
+    name: str
+    index: int
+    f_hz: tuple[float, ...]
+    zeta: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class LoopConstraints:
+    """The SISO constraint data of one designed axis on one FRD (whole FRD band)."""
+
+    frd: int  # index of the FRD (robust design)
+    axis: int  # position in ``DesignProblem.axes``
+    freq_hz: np.ndarray  # (n_c,)
+    g: np.ndarray  # G_jj (n_c,)
+    phi: np.ndarray  # basis (n_c, p_j)
+    ws: np.ndarray  # |w_s| (n_c,)
+    wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without a lower bound
+
+
+def sensitivity_weights(g: np.ndarray, v_s: float, v_u: float | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """``|w_s|`` (journal 22-23) and ``|w_u|`` (conference 28) from ``G_jj`` (n_c,)."""
+    mag = np.abs(1.0 + g)
+    peak = int(np.argmin(mag))  # the SISO sensitivity peak
+    ws = v_s * mag.copy()
+    ws[peak + 1 :] = v_s * mag[peak]
+    wu = None
+    if v_u is not None:
+        wu = v_u * mag.copy()
+        wu[peak + 1 :] = np.inf
+    return ws, wu
+
+
+@dataclass
+class DesignProblem:
+    """Precomputed data of the CCP; pure arrays, no solver state."""
+
+    objective: str
+    axes: tuple[DesignedAxis, ...]
+    X0: np.ndarray  # (n_o, n_e, n_y)
+    A1: np.ndarray  # (n_o, n_e, n_y)
+    phi_obj: tuple[np.ndarray, ...]  # per designed axis (n_o, p_j)
+    loops: tuple[LoopConstraints, ...]
+    scale: np.ndarray = field(init=False)  # (p,) variable scaling: rho_scaled = rho * scale
+    slices: tuple[slice, ...] = field(init=False)
+
+    def __post_init__(self) -> None:
+        sizes = [2 * len(a.f_hz) for a in self.axes]
+        bounds = np.cumsum([0, *sizes])
+        self.slices = tuple(slice(int(bounds[i]), int(bounds[i + 1])) for i in range(len(sizes)))
+        peak = np.zeros(int(bounds[-1]))
+        for loop in self.loops:
+            peak[self.slices[loop.axis]] = np.maximum(
+                peak[self.slices[loop.axis]], np.abs(loop.phi).max(axis=0)
+            )
+        for i, phi in enumerate(self.phi_obj):
+            peak[self.slices[i]] = np.maximum(peak[self.slices[i]], np.abs(phi).max(axis=0))
+        self.scale = peak
+
+    @property
+    def n_rho(self) -> int:
+        return self.scale.size
+
+    # --- true functions of rho -----------------------------------------------------------------
+
+    def X(self, rho: np.ndarray) -> np.ndarray:
+        """``D^+ (I + G F(rho)) W`` on the objective grid, (n_o, n_e, n_y)."""
+        fm1 = np.zeros(self.X0.shape[::2], dtype=complex)  # (n_o, n_y)
+        for a, sl, phi in zip(self.axes, self.slices, self.phi_obj, strict=True):
+            fm1[:, a.index] = _cmv(phi, rho[sl])
+        return self.X0 + self.A1 * fm1[:, None, :]
+
+    def gamma(self, rho: np.ndarray) -> float:
+        """The true objective: ``min_f ||X||_F^2`` or ``min_{f,e} ||X[e, :]||_1``."""
+        X = self.X(rho)
+        if self.objective == "frobenius":
+            return float(np.min(np.sum(np.abs(X) ** 2, axis=(1, 2))))
+        return float(np.min(np.sum(np.abs(X), axis=2)))
+
+    def z(self, loop: LoopConstraints, rho: np.ndarray) -> np.ndarray:
+        """``1 + G_jj F_j(rho)`` on the FRD grid, (n_c,)."""
+        return 1.0 + loop.g * (1.0 + _cmv(loop.phi, rho[self.slices[loop.axis]]))
+
+    def violation(self, rho: np.ndarray, rtol: float = 0.0) -> str | None:
+        """None if ``rho`` satisfies every true constraint, else a message naming the worst one."""
+        for loop in self.loops:
+            z = self.z(loop, rho)
+            name = self.axes[loop.axis].name
+            base = 1.0 + loop.g
+            checks = [
+                ("gain |1 + G F| >= |w_s|", np.abs(z) - loop.ws * (1 - rtol), loop.ws),
+                (
+                    "phase Re(conj(1 + G)(1 + G F)) >= 0",
+                    np.real(np.conj(base) * z) / np.abs(base) + rtol,
+                    np.ones_like(loop.ws),
+                ),
+            ]
+            if loop.wu is not None:
+                checks.append(("lower bound |1 + G F| <= |w_u|", loop.wu * (1 + rtol) - np.abs(z), loop.ws))
+            for what, margin, ref in checks:
+                i = int(np.argmin(margin / ref))
+                if margin[i] < 0:
+                    return (
+                        f"axis {name}: {what} violated at {loop.freq_hz[i]:.4g} Hz (FRD {loop.frd}, "
+                        f"|1 + G F| = {abs(z[i]):.4g}, |w_s| = {loop.ws[i]:.4g})"
+                    )
+        return None
+
+    # --- the linearized subproblem ------------------------------------------------------------
+
+    def linearize(self, rho_k: np.ndarray) -> tuple[np.ndarray, list[RowBlock], list[ConeBlock], float]:
+        """The LP around ``rho_k`` in scaled variables ``x = [rho * scale, gamma / gamma_ref]``.
+
+        Returns ``(c, rows, cones, gamma_ref)``; maximize ``c @ x``.
+        """
+        n = self.n_rho
+        inv = 1.0 / self.scale
+        gamma_ref = max(self.gamma(rho_k), 1e-300)
+        rows = [self._objective_rows(rho_k, inv, gamma_ref)]
+        cones = []
+        for loop in self.loops:
+            sl = self.slices[loop.axis]
+            name = self.axes[loop.axis].name
+            gphi = loop.g[:, None] * loop.phi * inv[sl][None, :]  # dz/dx (n_c, p_j)
+            z_k = self.z(loop, rho_k)
+            z0 = 1.0 + loop.g  # z at rho = 0 (x = 0)
+            u = np.conj(z_k) / np.abs(z_k)
+            rows.append(
+                _rows(
+                    f"gain {name} FRD {loop.frd}",
+                    -np.real(u[:, None] * gphi),
+                    np.real(u * z0) - loop.ws,
+                    n,
+                    sl,
+                    margin=True,
+                )
+            )
+            v = np.conj(z0) / np.abs(z0)
+            rows.append(
+                _rows(
+                    f"phase {name} FRD {loop.frd}",
+                    -np.real(v[:, None] * gphi),
+                    np.abs(z0),
+                    n,
+                    sl,
+                    margin=True,
+                )
+            )
+            if loop.wu is not None:
+                keep = np.isfinite(loop.wu)
+                M = np.zeros((int(keep.sum()), 2, n + 1))
+                M[:, 0, sl] = np.real(gphi[keep])
+                M[:, 1, sl] = np.imag(gphi[keep])
+                m = np.stack([np.real(z0[keep]), np.imag(z0[keep])], axis=1)
+                cones.append(ConeBlock(f"lower bound {name} FRD {loop.frd}", M, m, loop.wu[keep]))
+        box = np.zeros((2 * n, n + 1))
+        box[:n, :n], box[n:, :n] = np.eye(n), -np.eye(n)
+        rows.append(RowBlock("box", box, np.full(2 * n, _BOX), keep_all=True))
+        c = np.zeros(n + 1)
+        c[-1] = 1.0
+        return c, rows, cones, gamma_ref
+
+    def _objective_rows(self, rho_k: np.ndarray, inv: np.ndarray, gamma_ref: float) -> RowBlock:
+        X_k = self.X(rho_k)
+        n = self.n_rho
+        if self.objective == "frobenius":
+            # gamma <= 2 Re<X_k, X0> - ||X_k||^2 + sum_j 2 Re(c_fj phi_j) rho_j,  c_fj = sum_e conj(X_k) A1
+            const = 2 * np.real(np.sum(np.conj(X_k) * self.X0, axis=(1, 2))) - np.sum(
+                np.abs(X_k) ** 2, axis=(1, 2)
+            )
+            cfj = np.sum(np.conj(X_k) * self.A1, axis=1)  # (n_o, n_y)
+            coef = np.zeros((const.size, n))
+            for a, sl, phi in zip(self.axes, self.slices, self.phi_obj, strict=True):
+                coef[:, sl] = 2 * np.real(cfj[:, a.index, None] * phi) * inv[sl]
+        else:
+            # gamma <= sum_j Re(u X0) + sum_j Re(u A1 phi_j) rho_j per (f, e),  u = conj(X_k)/|X_k|
+            mag = np.abs(X_k)
+            u = np.where(mag > 0, np.conj(X_k) / np.where(mag > 0, mag, 1.0), 0.0)
+            const = np.real(np.sum(u * self.X0, axis=2)).ravel()  # (n_o * n_e,)
+            ua = u * self.A1  # (n_o, n_e, n_y)
+            coef = np.zeros((const.size, n))
+            for a, sl, phi in zip(self.axes, self.slices, self.phi_obj, strict=True):
+                block = np.real(ua[:, :, a.index, None] * phi[:, None, :]) * inv[sl]  # (n_o, n_e, p_j)
+                coef[:, sl] = block.reshape(-1, block.shape[-1])
+        A = np.concatenate([-coef, np.full((const.size, 1), gamma_ref)], axis=1)
+        norm = np.linalg.norm(A, axis=1)
+        return RowBlock("objective", A / norm[:, None], const / norm)
+
+
+def _rows(name: str, coef: np.ndarray, b: np.ndarray, n: int, sl: slice, margin: bool) -> RowBlock:
+    """Normalized rows ``coef @ x[sl] <= b`` embedded in the full variable vector (n + 1 with gamma)."""
+    A = np.zeros((b.size, n + 1))
+    A[:, sl] = coef
+    norm = np.linalg.norm(A, axis=1)
+    norm = np.where(norm > 0, norm, 1.0)
+    b_n = b / norm - (_MARGIN if margin else 0.0)
+    return RowBlock(name, A / norm[:, None], b_n)
+
+
+@dataclass(frozen=True)
+class Iterate:
+    k: int
+    gamma: float
+    step_s: float
+    rows: int  # working-set rows of the final solve
+    note: str = ""
+
+
+@dataclass
+class CCPResult:
+    rho: np.ndarray  # the best feasible iterate (unscaled), (p,)
+    iterations: list[Iterate]
+    status: str  # "converged" | "max_iterations" | "failed"
+    message: str
+    history: list[np.ndarray]  # every accepted rho, in order (for certification fallback)
+
+
+def feasible_start(problem: DesignProblem, rho0: np.ndarray, steps: int = 40) -> tuple[np.ndarray, float]:
+    """The largest ``alpha`` in [0, 1] with ``alpha * rho0`` feasible (bisection), and that point.
+
+    Raises ValueError naming the violated constraint if even ``rho = 0`` is infeasible.
+    """
+    if problem.violation(rho0) is None:
+        return rho0, 1.0
+    msg = problem.violation(np.zeros_like(rho0))
+    if msg is not None:
+        raise ValueError(f"no feasible filter: already without filters, {msg}")
+    lo, hi = 0.0, 1.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if problem.violation(mid * rho0) is None:
+            lo = mid
+        else:
+            hi = mid
+    return lo * rho0, lo
+
+
+def run_ccp(
+    problem: DesignProblem,
+    rho0: np.ndarray,
+    *,
+    tolerance: float = 1.001,
+    max_iterations: int = 100,
+    progress: Callable[[Iterate], None] | None = None,
+) -> CCPResult:
+    """Algorithm 1: iterate linearize -> solve -> accept until ``gamma_k / gamma_(k-1) < tolerance``.
+
+    ``rho0`` (p,) is the initial design (it need not satisfy the gain constraint: if the first
+    subproblem is infeasible, the start is pulled back to the largest feasible ``alpha * rho0``).
+    Each accepted iterate satisfies the true constraints on the grid; on failure the last
+    accepted iterate (or no filter, ``rho = 0``) is returned with a message naming the axis.
+    """
+    rho = np.asarray(rho0, dtype=float).copy()
+    feasible = problem.violation(rho) is None
+    iterations = [Iterate(0, problem.gamma(rho), 0.0, 0, "initial" + ("" if feasible else " (infeasible)"))]
+    history: list[np.ndarray] = [rho.copy()] if feasible else []
+    prev_gamma = iterations[0].gamma if feasible else None
+    status, message = "max_iterations", f"stopped after max_iterations = {max_iterations}"
+    warm: WorkingSet | None = None
+    for k in range(1, max_iterations + 1):
+        t0 = time.perf_counter()
+        note = ""
+        try:
+            try:
+                x_new, warm = _solve_step(problem, rho, warm)
+            except SubproblemError as exc:
+                if feasible:
+                    raise
+                rho, alpha = feasible_start(problem, rho)
+                feasible, prev_gamma = True, problem.gamma(rho)
+                history.append(rho.copy())
+                note = f"restarted from {alpha:.3g} x initial (subproblem {exc.status} at the initial point)"
+                x_new, warm = _solve_step(problem, rho, None)
+        except (SubproblemError, ValueError) as exc:
+            return _failed(problem, history, iterations, k, exc)
+        candidate = x_new[:-1] / problem.scale
+        violated = problem.violation(candidate)
+        if violated is not None:
+            if not feasible:
+                return _failed(
+                    problem, history, iterations, k, ValueError(f"step from the initial point: {violated}")
+                )
+            candidate, t = _backtrack(problem, rho, candidate)
+            note = f"backtracked to t = {t:.3g} ({violated})"
+        gamma = problem.gamma(candidate)
+        if prev_gamma is not None and gamma < prev_gamma * (1 - 1e-9):
+            status, message = "converged", f"no further improvement at iteration {k}"
+            break
+        step = Iterate(k, gamma, time.perf_counter() - t0, warm.size, note)
+        iterations.append(step)
+        if progress is not None:
+            progress(step)
+        rho, feasible = candidate, True
+        history.append(rho.copy())
+        if prev_gamma is not None and prev_gamma > 0 and gamma / prev_gamma < tolerance:
+            status, message = "converged", f"gamma_k / gamma_(k-1) = {gamma / prev_gamma:.6f} < {tolerance}"
+            break
+        prev_gamma = gamma
+    return CCPResult(history[-1], iterations, status, message, history)
+
+
+def _solve_step(
+    problem: DesignProblem, rho: np.ndarray, warm: WorkingSet | None
+) -> tuple[np.ndarray, WorkingSet]:
+    """Solve the subproblem linearized at ``rho``; returns ``x = [rho, gamma]`` (unscaled gamma)."""
+    c, rows, cones, gamma_ref = problem.linearize(rho)
+    x0 = np.concatenate([rho * problem.scale, [1.0]])
+    sol = solve_subproblem(c, rows, cones, x0, warm=warm)
+    x = sol.x.copy()
+    x[-1] *= gamma_ref
+    return x, sol.working_set
+
+
+def _backtrack(problem: DesignProblem, rho: np.ndarray, candidate: np.ndarray) -> tuple[np.ndarray, float]:
+    """Halve the step ``rho -> candidate`` until the true constraints hold (t = 0 keeps ``rho``)."""
+    t = 1.0
+    for _ in range(30):
+        t *= 0.5
+        trial = rho + t * (candidate - rho)
+        if problem.violation(trial) is None:
+            return trial, t
+    return rho.copy(), 0.0
+
+
+def _diagnose(problem: DesignProblem, rho: np.ndarray) -> str:
+    """Name the designed axis whose constraints alone make the subproblem fail at ``rho``."""
+    c, rows, cones, _ = problem.linearize(rho)
+    x0 = np.concatenate([rho * problem.scale, [1.0]])
+    for axis in problem.axes:
+        mine = [r for r in rows if r.name in ("objective", "box") or r.name.split(" ")[1] == axis.name]
+        mine_c = [cn for cn in cones if cn.name.split(" ")[2] == axis.name]
+        try:
+            solve_subproblem(c, mine, mine_c, x0)
+        except SubproblemError:
+            return f"the constraints of axis {axis.name} cannot be met"
+    return "no single axis is infeasible on its own (the axes conflict, or the solver failed numerically)"
+
+
+def _failed(
+    problem: DesignProblem, history: list[np.ndarray], iterations: list[Iterate], k: int, exc: Exception
+) -> CCPResult:
+    """A failed run: the last accepted iterate (or no filter) and a message naming axis and iteration."""
+    rho = history[-1] if history else np.zeros(problem.n_rho)
+    if isinstance(exc, SubproblemError):
+        message = f"iteration {k}: subproblem failed ({exc.status}): {exc}; {_diagnose(problem, rho)}"
+    else:
+        message = f"iteration {k}: {exc}"
+    if history:
+        message += f"; returning the last feasible iterate (iteration {iterations[-1].k})"
+    else:
+        message += "; returning no filter (rho = 0)"
+    return CCPResult(rho, iterations, "failed", message, history or [rho])
+
+
+def build_problem(
+    objective: str,
+    axes: Sequence[DesignedAxis],
+    G_obj: np.ndarray,
+    D: np.ndarray,
+    w: np.ndarray,
+    phi_obj: Sequence[np.ndarray],
+    loops: Sequence[LoopConstraints],
+) -> DesignProblem:
+    """Precompute ``X0 = D^+ (I + G) W`` and ``A1 = D^+ G W`` on the objective grid.
+
+    ``G_obj`` (n_o, n_y, n_y), ``D`` (n_o, n_y, n_e), ``w`` (n_y,) the diagonal of W.
+    """
+    D_pinv = np.linalg.pinv(D)  # (n_o, n_e, n_y)
+    A1 = (D_pinv @ G_obj) * w[None, None, :]
+    X0 = D_pinv * w[None, None, :] + A1
+    return DesignProblem(objective, tuple(axes), X0, A1, tuple(phi_obj), tuple(loops))

@@ -1,0 +1,63 @@
+"""``stagehil design``: load files, run the design with a live progress line, print the table, write JSON."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from services.design.ccp import Iterate
+from services.design.config import ConfigError, load_config
+from services.design.engine import design
+from services.frd import FRD
+from services.spectra import Spectra
+
+
+def _progress(it: Iterate) -> None:
+    note = f"  {it.note}" if it.note else ""
+    print(
+        f"  iteration {it.k:3d}  gamma = {it.gamma:.6g}  step {1e3 * it.step_s:7.1f} ms  "
+        f"rows {it.rows}{note}",
+        flush=True,
+    )
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write ``data`` as JSON via a temporary file and rename, so a crash never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def run_design(
+    frd_paths: Sequence[Path], spectra_path: Path, config_path: Path, out: Path, quiet: bool = False
+) -> int:
+    """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input)."""
+    try:
+        frds = [FRD.load(p) for p in frd_paths]
+        spectra = Spectra.load(spectra_path)
+        config = load_config(config_path)
+        if not quiet:
+            print(
+                f"design: {config.objective}, band {config.band_hz[0]}-{config.band_hz[1]} Hz, "
+                f"{len(frds)} FRD(s), {len(spectra.regions)} regions, axes {', '.join(config.axes)}"
+            )
+        result = design(frds, spectra, config, progress=None if quiet else _progress)
+    except (ConfigError, ValueError) as exc:
+        print(f"stagehil design: error: {exc}", file=sys.stderr)
+        return 2
+    write_json_atomic(out, result.to_json())
+    print("RMS errors over all regions in nm (translations) and nrad (rotations):")
+    print(result.table(unit_scale=1e9))
+    for name, cert in result.stability.items():
+        print(f"stability ({name}): {cert.verdict} - {cert.reason}")
+    print(
+        f"{result.ccp.status}: {result.ccp.message}; {len(result.ccp.iterations) - 1} iterations, "
+        f"{result.elapsed_s:.3f} s -> {out}"
+    )
+    if not result.ok:
+        print(f"stagehil design: error: {result.ccp.message}", file=sys.stderr)
+        return 1
+    return 0

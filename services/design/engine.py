@@ -1,0 +1,208 @@
+"""One whole design run: data -> initial filters -> CCP -> certificates and metrics.
+
+``design(frds, spectra, config)`` is the single entry point used by the CLI and the REST service.
+The first FRD is the nominal plant (objective and disturbance estimate); every FRD constrains the
+filters (robust design).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.datafile import DataError
+from services.design.ccp import (
+    CCPResult,
+    DesignedAxis,
+    Iterate,
+    LoopConstraints,
+    build_problem,
+    run_ccp,
+    sensitivity_weights,
+)
+from services.design.config import DesignConfig
+from services.design.initial import initial_filters
+from services.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
+from services.design.resonances import inverse_disturbance_spectrum, select_resonances
+from services.design.stability import StabilityCertificate, certify
+from services.filters import FilterBank, resonant_basis
+from services.frd import FRD
+from services.spectra import Spectra, pair
+
+RESULT_FORMAT = "stagehil.design/1"
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """Everything a design run produces (``to_json`` gives the documented ``result.json``)."""
+
+    axes: tuple[str, ...]
+    initial: FilterBank
+    optimized: FilterBank
+    metrics: dict[str, Evaluation]  # "without" | "initial" | "optimized"
+    stability: dict[str, StabilityCertificate]  # "initial" | "optimized"
+    ccp: CCPResult
+    elapsed_s: float
+    config: DesignConfig
+
+    @property
+    def ok(self) -> bool:
+        return self.ccp.status != "failed"
+
+    def table(self, unit_scale: float = 1.0) -> str:
+        """Table-I-style comparison (per-axis RMS and normalized Frobenius figure)."""
+        return comparison_table(self.metrics, self.axes, unit_scale=unit_scale)
+
+    def to_json(self) -> dict:
+        return {
+            "format": RESULT_FORMAT,
+            "status": self.ccp.status,
+            "message": self.ccp.message,
+            "axes": list(self.axes),
+            "objective": self.config.objective,
+            "filters": {"initial": self.initial.to_json(), "optimized": self.optimized.to_json()},
+            "metrics": {k: v.to_dict() for k, v in self.metrics.items()},
+            "iterations": [
+                {"k": it.k, "gamma": it.gamma, "step_s": it.step_s, "rows": it.rows, "note": it.note}
+                for it in self.ccp.iterations
+            ],
+            "stability": {k: v.to_dict() for k, v in self.stability.items()},
+            "elapsed_s": self.elapsed_s,
+        }
+
+
+def _check_frds(frds: Sequence[FRD]) -> None:
+    if not frds:
+        raise DataError("design needs at least one FRD")
+    for i, frd in enumerate(frds[1:], start=1):
+        if frd.axes != frds[0].axes:
+            raise DataError(f"{frd.source}: FRD {i} axes {frd.axes} differ from FRD 0 axes {frds[0].axes}")
+
+
+def _resonances(
+    config: DesignConfig, freq: np.ndarray, D: np.ndarray, axes: tuple[str, ...], frd: FRD
+) -> dict[str, tuple[float, ...]]:
+    inverse = None
+    chosen: dict[str, tuple[float, ...]] = {}
+    for name, ax in config.axes.items():
+        if name not in axes:
+            raise DataError(f"config axis {name!r} is not in the FRD (axes {axes})")
+        if ax.auto:
+            if inverse is None:
+                inverse = inverse_disturbance_spectrum(D)
+            chosen[name] = select_resonances(
+                freq, inverse[:, axes.index(name)], ax.n_resonances, ax.min_separation_hz
+            )
+        else:
+            chosen[name] = ax.resonances_hz
+        for f in chosen[name]:
+            if not frd.freq_hz[0] <= f <= frd.freq_hz[-1]:
+                raise DataError(
+                    f"axis {name}: resonance {f} Hz is outside the FRD band "
+                    f"[{frd.freq_hz[0]}, {frd.freq_hz[-1]}] Hz"
+                )
+    return chosen
+
+
+def initial_bank(frd: FRD, resonances: dict[str, tuple[float, ...]], config: DesignConfig) -> FilterBank:
+    """Initial filters by stable resonant modes (journal eqs. 13-15), ``G_kk(j w_r)`` from ``frd.at``."""
+
+    def g_at(f_hz: float) -> np.ndarray:
+        return frd.at(np.array([f_hz]))[0]
+
+    pairs = []
+    for name, freqs in resonances.items():
+        bank = initial_filters(
+            frd.freq_hz, frd.response, frd.axes, {name: freqs}, config.zeta_of(name), config.K, G_at=g_at
+        )
+        pairs.append((name, bank.filters[name]))
+    return FilterBank(tuple(pairs))
+
+
+def certify_bank(frds: Sequence[FRD], bank: FilterBank) -> StabilityCertificate:
+    """Worst-case certificate over every FRD (each on its own grid)."""
+    worst: StabilityCertificate | None = None
+    rank = {"stable": 0, "inconclusive": 1, "unstable": 2}
+    for i, frd in enumerate(frds):
+        cert = certify(frd.freq_hz, frd.response, bank.response(frd.freq_hz, frd.axes), frd.axes)
+        if len(frds) > 1:
+            cert = StabilityCertificate(
+                **{**cert.__dict__, "reason": f"FRD {i} ({frd.source}): {cert.reason}"}
+            )
+        if worst is None or rank[cert.verdict] > rank[worst.verdict]:
+            worst = cert
+    assert worst is not None
+    return worst
+
+
+def design(
+    frds: Sequence[FRD],
+    spectra: Spectra,
+    config: DesignConfig,
+    progress: Callable[[Iterate], None] | None = None,
+) -> DesignResult:
+    """Run the whole design. Raises DataError/ConfigError on bad input; a failed optimization is
+    reported in ``result.ccp.status == "failed"`` with the best feasible filters found.
+    """
+    t0 = time.perf_counter()
+    _check_frds(frds)
+    nominal = frds[0]
+    axes = nominal.axes
+    G_all = pair(nominal, spectra)  # validates names, n_e >= n_y and the band
+    band = spectra.band(config.band_hz)
+    G_obj = nominal.at(band.freq_hz)
+    D_obj = disturbance(G_obj, band.spectra)
+    w = scaling(spectra.spectra, config.scaling)
+    resonances = _resonances(config, band.freq_hz, D_obj, axes, nominal)
+    init = initial_bank(nominal, resonances, config)
+
+    designed = tuple(
+        DesignedAxis(name, axes.index(name), freqs, tuple(r.zeta for r in init.filters[name]))
+        for name, freqs in resonances.items()
+    )
+    phi_obj = [resonant_basis(band.freq_hz, a.f_hz, a.zeta) for a in designed]
+    loops = []
+    for m, frd in enumerate(frds):
+        for i, a in enumerate(designed):
+            g = frd.response[:, a.index, a.index]
+            ws, wu = sensitivity_weights(g, config.v_s, config.v_u)
+            loops.append(
+                LoopConstraints(m, i, frd.freq_hz, g, resonant_basis(frd.freq_hz, a.f_hz, a.zeta), ws, wu)
+            )
+    problem = build_problem(config.objective, designed, G_obj, D_obj, w, phi_obj, loops)
+    rho0 = np.concatenate([init.rho(a.name) for a in designed])
+    result = run_ccp(
+        problem, rho0, tolerance=config.tolerance, max_iterations=config.max_iterations, progress=progress
+    )
+
+    def bank_of(rho: np.ndarray) -> FilterBank:
+        bank = init
+        for a, sl in zip(designed, problem.slices, strict=True):
+            bank = bank.with_rho(a.name, rho[sl])
+        return bank
+
+    optimized = bank_of(result.rho)
+    cert_opt = certify_bank(frds, optimized)
+    if cert_opt.verdict == "unstable":  # fall back to the latest certified-stable iterate
+        for rho in reversed(result.history[:-1]):
+            cert = certify_bank(frds, bank_of(rho))
+            if cert.verdict != "unstable":
+                result.message += (
+                    f"; last iterate failed the MIMO certificate ({cert_opt.reason}), returned an earlier one"
+                )
+                optimized, cert_opt, result.rho = bank_of(rho), cert, rho
+                break
+    metrics = {
+        "without": evaluate(G_all, None, disturbance(G_all, spectra.spectra), w, axes),
+        "initial": evaluate(
+            G_all, init.response(spectra.freq_hz, axes), disturbance(G_all, spectra.spectra), w, axes
+        ),
+        "optimized": evaluate(
+            G_all, optimized.response(spectra.freq_hz, axes), disturbance(G_all, spectra.spectra), w, axes
+        ),
+    }
+    stability = {"initial": certify_bank(frds, init), "optimized": cert_opt}
+    return DesignResult(axes, init, optimized, metrics, stability, result, time.perf_counter() - t0, config)

@@ -1,0 +1,167 @@
+"""One convex subproblem of the CCP, solved by Clarabel on a working set of rows.
+
+The subproblem is ``maximize c @ x`` subject to linear rows ``A x <= b`` (grouped in blocks that
+run along a frequency grid) and optional second-order cones ``||M_i x - m_i||_2 <= r_i`` (2-D,
+one per frequency). Most rows are far from active, so the problem is solved on a small working
+set (the rows nearest to activity at the current point, plus local minima of their slack along
+frequency); the solution is then checked against *every* row and the violated ones are added
+until none is violated. The result is the optimum of the full problem.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+
+@dataclass(frozen=True)
+class RowBlock:
+    """Linear rows ``A x <= b`` along one frequency grid; ``name`` identifies them in messages."""
+
+    name: str
+    A: np.ndarray  # (m, n_x)
+    b: np.ndarray  # (m,)
+    keep_all: bool = False  # always in the working set (e.g. variable bounds)
+
+
+@dataclass(frozen=True)
+class ConeBlock:
+    """2-D second-order cones ``|| M[i] x + m[i] ||_2 <= r[i]``, one per frequency."""
+
+    name: str
+    M: np.ndarray  # (m, 2, n_x)
+    m: np.ndarray  # (m, 2)
+    r: np.ndarray  # (m,)
+
+
+@dataclass(frozen=True)
+class WorkingSet:
+    """Selected row indices per block (``rows``) and per cone block (``cones``)."""
+
+    rows: tuple[np.ndarray, ...]
+    cones: tuple[np.ndarray, ...]
+
+    @property
+    def size(self) -> int:
+        return sum(s.size for s in self.rows) + sum(s.size for s in self.cones)
+
+
+@dataclass(frozen=True)
+class SubproblemSolution:
+    x: np.ndarray
+    rounds: int  # working-set rounds
+    working_set: WorkingSet  # the final working set (the rows near activity at x)
+
+
+class SubproblemError(RuntimeError):
+    """The subproblem could not be solved (infeasible or numerical failure)."""
+
+    def __init__(self, status: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def _pick(slack: np.ndarray, k_smallest: int, window: float) -> np.ndarray:
+    """Rows worth keeping: the ``k_smallest`` slacks and local slack minima below ``window``."""
+    m = slack.size
+    if m <= k_smallest:
+        return np.arange(m)
+    keep = np.zeros(m, dtype=bool)
+    keep[np.argpartition(slack, k_smallest)[:k_smallest]] = True
+    interior = (slack[1:-1] <= slack[:-2]) & (slack[1:-1] <= slack[2:])
+    local = np.flatnonzero(interior) + 1
+    keep[local[slack[local] < window]] = True
+    return np.flatnonzero(keep)
+
+
+def _violated(viol: np.ndarray, tol: float, limit: int = 8, stencil: int = 1) -> np.ndarray:
+    """Violated rows to add: each local maximum of the violation along frequency (one per bump)
+    with ``stencil`` neighbours on each side, so the bump's peak cannot just slide to the next row."""
+    bad = viol > tol
+    if not bad.any():
+        return np.empty(0, dtype=int)
+    padded = np.concatenate([[-np.inf], viol, [-np.inf]])
+    peak = np.flatnonzero(bad & (padded[1:-1] >= padded[:-2]) & (padded[1:-1] >= padded[2:]))
+    peak = peak[np.argsort(viol[peak])[::-1][:limit]]
+    around = (peak[:, None] + np.arange(-stencil, stencil + 1)[None, :]).ravel()
+    return np.unique(around[(around >= 0) & (around < viol.size)])
+
+
+def solve_subproblem(
+    c: np.ndarray,
+    rows: list[RowBlock],
+    cones: list[ConeBlock],
+    x_current: np.ndarray,
+    *,
+    warm: WorkingSet | None = None,
+    k_smallest: int = 16,
+    window: float = 0.05,
+    check_tol: float = 1e-8,
+    max_rounds: int = 30,
+) -> SubproblemSolution:
+    """Maximize ``c @ x`` over all ``rows`` and ``cones`` (see the module docstring).
+
+    Rows are expected to be normalized (unit coefficient norm) so slacks are comparable; a
+    violation below ``check_tol`` is accepted. ``warm`` (the previous solution's working set,
+    same blocks) seeds the working set. Raises SubproblemError when Clarabel reports
+    infeasibility or fails.
+    """
+    n_x = c.size
+    lin_sel = []
+    for j, blk in enumerate(rows):
+        slack = blk.b - blk.A @ x_current
+        sel = np.arange(blk.b.size) if blk.keep_all else _pick(slack, k_smallest, window)
+        lin_sel.append(sel if warm is None else np.union1d(sel, warm.rows[j]))
+    cone_sel = []
+    for j, blk in enumerate(cones):
+        slack = blk.r - np.linalg.norm(blk.M @ x_current + blk.m, axis=1)
+        sel = _pick(slack / np.maximum(blk.r, 1e-300), k_smallest, window)
+        cone_sel.append(sel if warm is None else np.union1d(sel, warm.cones[j]))
+
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.presolve_enable = False
+    P = sp.csc_matrix((n_x, n_x))
+    for rounds in range(1, max_rounds + 1):
+        A_parts = [blk.A[idx] for blk, idx in zip(rows, lin_sel, strict=True)]
+        b_parts = [blk.b[idx] for blk, idx in zip(rows, lin_sel, strict=True)]
+        n_lin = sum(a.shape[0] for a in A_parts)
+        cone_types: list = [clarabel.NonnegativeConeT(n_lin)] if n_lin else []
+        for blk, idx in zip(cones, cone_sel, strict=True):
+            for i in idx:
+                # s = b - A x in SOC(3): s = [r, M x + m] -> A = [0; -M], b = [r; m]
+                A_parts.append(np.vstack([np.zeros((1, n_x)), -blk.M[i]]))
+                b_parts.append(np.concatenate([[blk.r[i]], blk.m[i]]))
+                cone_types.append(clarabel.SecondOrderConeT(3))
+        A = sp.csc_matrix(np.vstack(A_parts))
+        b = np.concatenate(b_parts)
+        solver = clarabel.DefaultSolver(P, -c, A, b, cone_types, settings)
+        sol = solver.solve()
+        status = str(sol.status).split(".")[-1]
+        if status not in ("Solved", "AlmostSolved"):
+            raise SubproblemError(status, f"Clarabel: {status} on {b.size} rows (working-set round {rounds})")
+        x = np.asarray(sol.x)
+        added = 0
+        for j, blk in enumerate(rows):
+            viol = blk.A @ x - blk.b
+            new = np.setdiff1d(_violated(viol, check_tol), lin_sel[j])
+            if new.size:
+                lin_sel[j] = np.union1d(lin_sel[j], new)
+                added += new.size
+        for j, blk in enumerate(cones):
+            viol = (np.linalg.norm(blk.M @ x + blk.m, axis=1) - blk.r) / np.maximum(blk.r, 1e-300)
+            new = np.setdiff1d(_violated(viol, check_tol), cone_sel[j])
+            if new.size:
+                cone_sel[j] = np.union1d(cone_sel[j], new)
+                added += new.size
+        if not added:
+            near = [sel[blk.b[sel] - blk.A[sel] @ x < window] for blk, sel in zip(rows, lin_sel, strict=True)]
+            near_c = [
+                sel[(blk.r[sel] - np.linalg.norm(blk.M[sel] @ x + blk.m[sel], axis=1)) < window * blk.r[sel]]
+                for blk, sel in zip(cones, cone_sel, strict=True)
+            ]
+            return SubproblemSolution(x, rounds, WorkingSet(tuple(near), tuple(near_c)))
+    raise SubproblemError("MaxRounds", f"working set did not settle in {max_rounds} rounds")

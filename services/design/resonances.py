@@ -1,0 +1,42 @@
+"""Automatic choice of resonance frequencies from the inverse disturbance spectrum (journal Fig. 8).
+
+For axis ``k`` the inverse disturbance spectrum is ``q_k(f) = ||D^+(f)[:, k]||_2`` (over the regions):
+where the disturbance seen by that axis is large, ``q_k`` dips. The resonances are the ``n``
+deepest dips, i.e. the largest peaks of ``1 / q_k``, at least ``min_separation_hz`` apart.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.signal
+
+
+def inverse_disturbance_spectrum(D: np.ndarray) -> np.ndarray:
+    """``||D^+(f)[:, k]||_2`` for every frequency and output, (n_f, n_y); ``D`` is (n_f, n_y, n_e)."""
+    return np.linalg.norm(np.linalg.pinv(D), axis=1)
+
+
+def select_resonances(
+    freq_hz: np.ndarray, inverse_spectrum: np.ndarray, n: int, min_separation_hz: float
+) -> tuple[float, ...]:
+    """The ``n`` largest local peaks of ``1 / inverse_spectrum`` (n_f,), greedily kept at least
+    ``min_separation_hz`` apart, returned in increasing frequency (Hz).
+
+    Raises ValueError if fewer than ``n`` separated peaks exist.
+    """
+    height = 1.0 / inverse_spectrum
+    peaks, _ = scipy.signal.find_peaks(height)
+    order = peaks[np.argsort(height[peaks])[::-1]]
+    chosen: list[float] = []
+    for idx in order:
+        f = float(freq_hz[idx])
+        if all(abs(f - c) >= min_separation_hz for c in chosen):
+            chosen.append(f)
+            if len(chosen) == n:
+                break
+    if len(chosen) < n:
+        raise ValueError(
+            f"only {len(chosen)} peaks at least {min_separation_hz} Hz apart were found in the "
+            f"inverse disturbance spectrum on [{freq_hz[0]}, {freq_hz[-1]}] Hz, {n} requested"
+        )
+    return tuple(sorted(chosen))

@@ -1,0 +1,244 @@
+"""The design engine: feasibility of every iterate, improvement, objectives, robust design,
+auto resonance selection, infeasible configurations, and the working-set LP against a full
+cvxpy formulation of the same subproblem."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import tomllib
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from services.design.ccp import _solve_step
+from services.design.config import AxisConfig, ConfigError, DesignConfig, config_from_dict
+from services.design.engine import design
+from services.examples import EXAMPLE_CONFIG, PEAKS_HZ, synthetic_data, two_dof_model
+from services.frd import FRD
+
+
+@pytest.fixture(scope="module")
+def config() -> DesignConfig:
+    return config_from_dict(tomllib.loads(EXAMPLE_CONFIG))
+
+
+@pytest.fixture(scope="module")
+def result(example, config):
+    frd, spectra = example
+    return design([frd], spectra, config)
+
+
+def _true_constraint_margins(frd: FRD, bank, v_s: float):
+    """Independent check of journal (11)/(22)/(23) and (12) in angle form, per designed axis."""
+    F = bank.response(frd.freq_hz, frd.axes)
+    out = {}
+    for axis in bank.axes:
+        k = frd.axes.index(axis)
+        g = frd.response[:, k, k]
+        base = 1 + g
+        peak = np.argmin(np.abs(base))
+        ws = v_s * np.where(np.arange(g.size) <= peak, np.abs(base), np.abs(base[peak]))
+        z = 1 + g * F[:, k]
+        dphi = np.angle(z / base)  # angle difference wrapped to (-pi, pi]
+        out[axis] = (np.min(np.abs(z) / ws), np.max(np.abs(dphi)))
+    return out
+
+
+def _bank(result, rho):
+    bank = result.initial
+    start = 0
+    for axis in bank.axes:
+        n = 2 * bank.n_resonances(axis)
+        bank = bank.with_rho(axis, rho[start : start + n])
+        start += n
+    return bank
+
+
+def test_every_accepted_iterate_satisfies_the_true_constraints(example, result, config):
+    frd, _ = example
+    assert len(result.ccp.history) >= 2
+    for rho in result.ccp.history:
+        for axis, (gain_ratio, phase) in _true_constraint_margins(
+            frd, _bank(result, rho), config.v_s
+        ).items():
+            assert gain_ratio >= 1 - 1e-9, axis
+            assert phase <= np.pi / 2 + 1e-9, axis
+
+
+def test_infeasible_initial_design_is_repaired(example, result, config):
+    """K = 10 gives initial filters that violate the gain constraint (as the paper's do); the first
+    step lands on a feasible point and the design reaches the same optimum as from K = 2."""
+    frd, spectra = example
+    res = design([frd], spectra, dataclasses.replace(config, K=10.0))
+    ratios = [r for r, _ in _true_constraint_margins(frd, res.initial, config.v_s).values()]
+    assert min(ratios) < 1.0
+    assert res.ccp.iterations[0].note == "initial (infeasible)"
+    for rho in res.ccp.history:
+        for gain_ratio, phase in _true_constraint_margins(frd, _bank(res, rho), config.v_s).values():
+            assert gain_ratio >= 1 - 1e-9 and phase <= np.pi / 2 + 1e-9
+    assert res.metrics["optimized"].fro_integral == pytest.approx(
+        result.metrics["optimized"].fro_integral, rel=1e-4
+    )
+
+
+def test_optimized_improves_and_gamma_is_monotone(result):
+    m = result.metrics
+    assert result.ccp.status == "converged"
+    assert m["optimized"].fro_integral < m["initial"].fro_integral < m["without"].fro_integral
+    gammas = [it.gamma for it in result.ccp.iterations[1:]]
+    assert all(b >= a * (1 - 1e-9) for a, b in itertools.pairwise(gammas))
+    assert result.stability["optimized"].verdict == "stable"
+
+
+def test_result_json_schema(result):
+    data = result.to_json()
+    assert set(data["filters"]) == {"initial", "optimized"}
+    assert set(data["metrics"]) == {"without", "initial", "optimized"}
+    for m in data["metrics"].values():
+        assert set(m) >= {"fro_integral", "fro_max", "rms"} and set(m["rms"]) == {"x", "theta_y"}
+    assert data["iterations"][0]["k"] == 0 and all({"k", "gamma"} <= set(it) for it in data["iterations"])
+    assert set(data["stability"]) == {"initial", "optimized"}
+    assert data["stability"]["optimized"]["verdict"] == "stable"
+    assert data["elapsed_s"] > 0
+    for res in data["filters"]["optimized"]["axes"]["x"]:
+        assert set(res) == {"f_hz", "zeta", "rho1", "rho2"}
+
+
+def test_auto_resonances_find_the_planted_peaks(result):
+    chosen = [r.f_hz for r in result.optimized.filters["theta_y"]]
+    assert len(chosen) == 3
+    for f in chosen:
+        assert min(abs(f - p) for p in PEAKS_HZ) < 0.1, chosen
+
+
+def test_row_l1_objective(example, config):
+    frd, spectra = example
+    res = design([frd], spectra, dataclasses.replace(config, objective="row-l1"))
+    assert res.ccp.status == "converged"
+    assert res.metrics["optimized"].fro_integral < res.metrics["without"].fro_integral
+    for rho in res.ccp.history:
+        for gain_ratio, phase in _true_constraint_margins(frd, _bank(res, rho), config.v_s).values():
+            assert gain_ratio >= 1 - 1e-9 and phase <= np.pi / 2 + 1e-9
+
+
+def test_lower_bound_cone(example, config):
+    """Conference (15)/(28): |1 + G F| <= v_u |1 + G| below the sensitivity peak, for every iterate."""
+    frd, spectra = example
+    res = design([frd], spectra, dataclasses.replace(config, v_u=1.5))
+    assert res.ccp.status in ("converged", "max_iterations")
+    F = res.optimized.response(frd.freq_hz, frd.axes)
+    for axis in res.optimized.axes:
+        k = frd.axes.index(axis)
+        base = 1 + frd.response[:, k, k]
+        below = np.arange(base.size) <= np.argmin(np.abs(base))
+        ratio = np.abs(1 + frd.response[:, k, k] * F[:, k])[below] / np.abs(base[below])
+        assert ratio.max() <= 1.5 * (1 + 1e-9)
+
+
+def test_robust_design_with_two_frds(example, config):
+    frd, spectra = example
+    heavy = dataclasses.replace(two_dof_model(), rigid_gain=two_dof_model().rigid_gain / 1.25)
+    frd2, _ = synthetic_data(heavy, PEAKS_HZ, np.array([1e-7, 2e-7]), 0, 12)
+    res = design([frd, frd2], spectra, config)
+    assert res.ccp.status == "converged"
+    for rho in (res.ccp.history[1], res.ccp.history[-1]):
+        for f in (frd, frd2):
+            for gain_ratio, phase in _true_constraint_margins(f, _bank(res, rho), config.v_s).values():
+                assert gain_ratio >= 1 - 1e-9 and phase <= np.pi / 2 + 1e-9
+    # the nominal-only design violates the second plant's constraints somewhere: robustness costs
+    nominal = design([frd], spectra, config)
+    worst = min(r for r, _ in _true_constraint_margins(frd2, nominal.optimized, config.v_s).values())
+    assert (
+        worst < 1
+        or res.metrics["optimized"].fro_integral >= nominal.metrics["optimized"].fro_integral * 0.999
+    )
+
+
+def test_infeasible_config_names_the_axis(example, config):
+    frd, spectra = example
+    res = design([frd], spectra, dataclasses.replace(config, v_s=1.2))
+    assert res.ccp.status == "failed"
+    assert "axis x" in res.ccp.message and "gain" in res.ccp.message and "iteration 1" in res.ccp.message
+    assert np.all(res.ccp.rho == 0)  # no feasible filter: the safe answer is none
+
+
+def test_bad_configs():
+    with pytest.raises(ConfigError, match="design.objective must be one of"):
+        config_from_dict({"design": {"objective": "h2"}, "axes": {"x": {"resonances_hz": [3.0]}}})
+    with pytest.raises(ConfigError, match=r"\[axes.q\]: unknown axis"):
+        config_from_dict({"axes": {"q": {"resonances_hz": [3.0]}}})
+    with pytest.raises(ConfigError, match="needs n_resonances >= 1"):
+        config_from_dict({"axes": {"x": {"resonances_hz": "auto"}}})
+    with pytest.raises(ConfigError, match=r"resonances_hz\[1\] must be a positive frequency"):
+        config_from_dict({"axes": {"x": {"resonances_hz": [3.0, -1.0]}}})
+    with pytest.raises(ConfigError, match="unknown key design.tol"):
+        config_from_dict({"design": {"tol": 1.01}, "axes": {"x": {"resonances_hz": [3.0]}}})
+    with pytest.raises(ConfigError, match="tolerance must be > 1"):
+        DesignConfig(axes={"x": AxisConfig((3.0,))}, tolerance=1.0)
+
+
+def test_resonance_outside_frd_band(example):
+    frd, spectra = example
+    cfg = DesignConfig(axes={"x": AxisConfig((5000.0,))})
+    with pytest.raises(ValueError, match=r"axis x: resonance 5000.0 Hz is outside the FRD band"):
+        design([frd], spectra, cfg)
+
+
+def _full_subproblem_cvxpy(problem, rho_k):
+    """The CCP subproblem written directly from the papers' equations, every row, in cvxpy."""
+    rho = cp.Variable(problem.n_rho)
+    gamma = cp.Variable()
+    X_k = problem.X(rho_k)
+    cons = []
+    n_y = X_k.shape[2]
+    fm1 = []
+    for j in range(n_y):
+        owners = [i for i, a in enumerate(problem.axes) if a.index == j]
+        if owners:
+            i = owners[0]
+            fm1.append(problem.phi_obj[i] @ rho[problem.slices[i]])
+        else:
+            fm1.append(np.zeros(X_k.shape[0]))
+    lin = 0
+    for j in range(n_y):
+        # sum_e 2 Re(conj(Xk) X) - |Xk|^2 over column j, X = X0 + A1 (F - 1)
+        col = problem.X0[:, :, j] + cp.multiply(
+            problem.A1[:, :, j], cp.reshape(fm1[j], (X_k.shape[0], 1), order="C")
+        )
+        lin = lin + cp.sum(2 * cp.real(cp.multiply(np.conj(X_k[:, :, j]), col)), axis=1)
+    cons.append(gamma <= lin - np.sum(np.abs(X_k) ** 2, axis=(1, 2)))
+    for loop in problem.loops:
+        sl = problem.slices[loop.axis]
+        z = 1 + loop.g + cp.multiply(loop.g, loop.phi @ rho[sl])
+        z_k = problem.z(loop, rho_k)
+        cons.append(cp.real(cp.multiply(np.conj(z_k) / np.abs(z_k), z)) >= loop.ws)
+        cons.append(cp.real(cp.multiply(np.conj(1 + loop.g), z)) >= 0)
+    prob = cp.Problem(cp.Maximize(gamma), cons)
+    prob.solve(solver=cp.CLARABEL)
+    return prob.value, rho.value
+
+
+def test_working_set_lp_equals_the_full_lp(example, config, result):
+    """Same optimum as the full problem (all rows of every frequency), independently formulated."""
+    from services.design import engine
+
+    frd, spectra = example
+    captured = {}
+    original = engine.build_problem
+
+    def spy(*args, **kwargs):
+        captured["problem"] = original(*args, **kwargs)
+        return captured["problem"]
+
+    engine.build_problem = spy
+    try:
+        design([frd], spectra, config)
+    finally:
+        engine.build_problem = original
+    problem = captured["problem"]
+    rho_k = result.ccp.history[1]
+    x, _ = _solve_step(problem, rho_k, None)
+    gamma_full, _ = _full_subproblem_cvxpy(problem, rho_k)
+    assert x[-1] == pytest.approx(gamma_full, rel=1e-5)
