@@ -32,6 +32,14 @@ def _cmd_design(args: argparse.Namespace) -> int:
     )
 
 
+def _cmd_filters_export(args: argparse.Namespace) -> int:
+    from services.design.cli import run_export
+
+    return run_export(
+        args.design, args.which, args.rate, args.json, args.header, (args.band[0], args.band[1])
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every sub-command registered."""
     parser = argparse.ArgumentParser(prog="stagehil", description=__doc__)
@@ -50,6 +58,24 @@ def build_parser() -> argparse.ArgumentParser:
     design.add_argument("--out", type=Path, required=True, help="result.json to write")
     design.add_argument("--quiet", action="store_true", help="no progress lines")
     design.set_defaults(func=_cmd_design)
+
+    filters = sub.add_parser("filters", help="resonant filter banks")
+    filters_sub = filters.add_subparsers(dest="filters_command", required=True)
+    export = filters_sub.add_parser("export", help="discretize a designed bank for a DSP (JSON and C header)")
+    export.add_argument("--design", type=Path, required=True, help="result.json of stagehil design")
+    export.add_argument("--which", choices=("initial", "optimized"), default="optimized")
+    export.add_argument("--rate", type=float, required=True, help="sample rate in Hz")
+    export.add_argument("--json", type=Path, default=None, help="write the coefficients as JSON")
+    export.add_argument("--header", type=Path, default=None, help="write a C99 header")
+    export.add_argument(
+        "--band",
+        type=float,
+        nargs=2,
+        default=(1.0, 20.0),
+        metavar=("LOW", "HIGH"),
+        help="band (Hz) on which the discrete/continuous deviation is reported",
+    )
+    export.set_defaults(func=_cmd_filters_export)
 
     example = sub.add_parser("example", help="write the synthetic 2-DOF example data and design.toml")
     example.add_argument("--out", type=Path, required=True, help="directory to write into")

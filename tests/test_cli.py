@@ -106,3 +106,46 @@ def test_infeasible_design_exits_nonzero_but_writes_the_result(tmp_path):
     assert res.returncode == 1
     assert "axis x" in res.stderr and "iteration 1" in res.stderr
     assert json.loads((tmp_path / "r.json").read_text())["status"] == "failed"
+
+
+def test_filters_export(tmp_path):
+    """The designed bank exported for a DSP: JSON coefficients reload to the same discrete response."""
+    from services.discrete import DiscreteFilterBank
+    from services.filters import FilterBank
+
+    _run("example", "--out", str(tmp_path), cwd=tmp_path)
+    _run(
+        "design",
+        "--frd",
+        str(tmp_path / "frd.npz"),
+        "--spectra",
+        str(tmp_path / "spectra.npz"),
+        "--config",
+        str(tmp_path / "design.toml"),
+        "--out",
+        str(tmp_path / "r.json"),
+        "--quiet",
+        cwd=tmp_path,
+    )
+    res = _run(
+        "filters",
+        "export",
+        "--design",
+        str(tmp_path / "r.json"),
+        "--rate",
+        "10000",
+        "--json",
+        str(tmp_path / "d.json"),
+        "--header",
+        str(tmp_path / "d.h"),
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr
+    assert "x: 3 sections, max |F_d - F_c| / |F_c| on 1.0-20.0 Hz" in res.stdout
+    dbank = DiscreteFilterBank.from_json(json.loads((tmp_path / "d.json").read_text()))
+    bank = FilterBank.from_json(json.loads((tmp_path / "r.json").read_text())["filters"]["optimized"])
+    f = np.linspace(1, 20, 50)
+    np.testing.assert_allclose(dbank.response(f, bank.axes), bank.response(f, bank.axes), rtol=1e-4)
+    assert "#define STAGEHIL_FILTERS_SAMPLE_RATE_HZ 10000.0" in (tmp_path / "d.h").read_text()
+    bad = _run("filters", "export", "--design", str(tmp_path / "nope.json"), "--rate", "1e4", cwd=tmp_path)
+    assert bad.returncode == 2 and "nope.json" in bad.stderr

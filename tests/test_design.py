@@ -8,13 +8,13 @@ import dataclasses
 import itertools
 import tomllib
 
-import cvxpy as cp
 import numpy as np
 import pytest
 
 from services.design.ccp import _solve_step
 from services.design.config import AxisConfig, ConfigError, DesignConfig, config_from_dict
-from services.design.engine import design
+from services.design.engine import design, prepare
+from services.design.reference import reference_step
 from services.examples import EXAMPLE_CONFIG, PEAKS_HZ, synthetic_data, two_dof_model
 from services.frd import FRD
 
@@ -186,59 +186,11 @@ def test_resonance_outside_frd_band(example):
         design([frd], spectra, cfg)
 
 
-def _full_subproblem_cvxpy(problem, rho_k):
-    """The CCP subproblem written directly from the papers' equations, every row, in cvxpy."""
-    rho = cp.Variable(problem.n_rho)
-    gamma = cp.Variable()
-    X_k = problem.X(rho_k)
-    cons = []
-    n_y = X_k.shape[2]
-    fm1 = []
-    for j in range(n_y):
-        owners = [i for i, a in enumerate(problem.axes) if a.index == j]
-        if owners:
-            i = owners[0]
-            fm1.append(problem.phi_obj[i] @ rho[problem.slices[i]])
-        else:
-            fm1.append(np.zeros(X_k.shape[0]))
-    lin = 0
-    for j in range(n_y):
-        # sum_e 2 Re(conj(Xk) X) - |Xk|^2 over column j, X = X0 + A1 (F - 1)
-        col = problem.X0[:, :, j] + cp.multiply(
-            problem.A1[:, :, j], cp.reshape(fm1[j], (X_k.shape[0], 1), order="C")
-        )
-        lin = lin + cp.sum(2 * cp.real(cp.multiply(np.conj(X_k[:, :, j]), col)), axis=1)
-    cons.append(gamma <= lin - np.sum(np.abs(X_k) ** 2, axis=(1, 2)))
-    for loop in problem.loops:
-        sl = problem.slices[loop.axis]
-        z = 1 + loop.g + cp.multiply(loop.g, loop.phi @ rho[sl])
-        z_k = problem.z(loop, rho_k)
-        cons.append(cp.real(cp.multiply(np.conj(z_k) / np.abs(z_k), z)) >= loop.ws)
-        cons.append(cp.real(cp.multiply(np.conj(1 + loop.g), z)) >= 0)
-    prob = cp.Problem(cp.Maximize(gamma), cons)
-    prob.solve(solver=cp.CLARABEL)
-    return prob.value, rho.value
-
-
 def test_working_set_lp_equals_the_full_lp(example, config, result):
     """Same optimum as the full problem (all rows of every frequency), independently formulated."""
-    from services.design import engine
-
     frd, spectra = example
-    captured = {}
-    original = engine.build_problem
-
-    def spy(*args, **kwargs):
-        captured["problem"] = original(*args, **kwargs)
-        return captured["problem"]
-
-    engine.build_problem = spy
-    try:
-        design([frd], spectra, config)
-    finally:
-        engine.build_problem = original
-    problem = captured["problem"]
-    rho_k = result.ccp.history[1]
-    x, _ = _solve_step(problem, rho_k, None)
-    gamma_full, _ = _full_subproblem_cvxpy(problem, rho_k)
-    assert x[-1] == pytest.approx(gamma_full, rel=1e-5)
+    problem = prepare([frd], spectra, config).problem
+    for rho_k in (result.ccp.history[0], result.ccp.history[1], result.ccp.history[-1]):
+        x, _ = _solve_step(problem, rho_k, None)
+        gamma_full, _ = reference_step(problem, rho_k)
+        assert x[-1] == pytest.approx(gamma_full, rel=1e-5)

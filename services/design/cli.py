@@ -61,3 +61,36 @@ def run_design(
         print(f"stagehil design: error: {result.ccp.message}", file=sys.stderr)
         return 1
     return 0
+
+
+def run_export(
+    design_path: Path,
+    which: str,
+    sample_rate_hz: float,
+    json_out: Path | None,
+    header_out: Path | None,
+    band_hz: tuple[float, float],
+) -> int:
+    """``stagehil filters export``: discretize a designed bank (Tustin, pre-warped) and write it."""
+    from services.discrete import discretize, max_relative_deviation
+    from services.filters import FilterBank
+
+    try:
+        data = json.loads(Path(design_path).read_text())
+        bank = FilterBank.from_json(data["filters"][which])
+        dbank = discretize(bank, sample_rate_hz)
+    except (OSError, KeyError, ValueError) as exc:
+        print(f"stagehil filters export: error: {design_path}: {exc!r}", file=sys.stderr)
+        return 2
+    for axis, dev in max_relative_deviation(bank, dbank, band_hz).items():
+        print(
+            f"{axis}: {len(bank.filters[axis])} sections, max |F_d - F_c| / |F_c| on "
+            f"{band_hz[0]}-{band_hz[1]} Hz = {dev:.3g}"
+        )
+    if json_out is not None:
+        write_json_atomic(json_out, dbank.to_json())
+        print(f"coefficients -> {json_out}")
+    if header_out is not None:
+        Path(header_out).write_text(dbank.c_header())
+        print(f"C header -> {header_out}")
+    return 0

@@ -17,6 +17,7 @@ from services.datafile import DataError
 from services.design.ccp import (
     CCPResult,
     DesignedAxis,
+    DesignProblem,
     Iterate,
     LoopConstraints,
     build_problem,
@@ -138,16 +139,39 @@ def certify_bank(frds: Sequence[FRD], bank: FilterBank) -> StabilityCertificate:
     return worst
 
 
-def design(
-    frds: Sequence[FRD],
-    spectra: Spectra,
-    config: DesignConfig,
-    progress: Callable[[Iterate], None] | None = None,
-) -> DesignResult:
-    """Run the whole design. Raises DataError/ConfigError on bad input; a failed optimization is
-    reported in ``result.ccp.status == "failed"`` with the best feasible filters found.
-    """
-    t0 = time.perf_counter()
+@dataclass(frozen=True)
+class PreparedDesign:
+    """Everything computed before the optimization: the CCP problem, the initial filters, and the
+    data the metrics are evaluated on (the nominal FRD on the full spectra grid)."""
+
+    problem: DesignProblem
+    initial: FilterBank
+    designed: tuple[DesignedAxis, ...]
+    freq_hz: np.ndarray  # (n_f,) the spectra grid
+    G_all: np.ndarray  # (n_f, n_y, n_y) on the spectra grid
+    D_all: np.ndarray  # (n_f, n_y, n_e) disturbance estimate on the spectra grid
+    w: np.ndarray  # (n_y,) scaling
+
+    @property
+    def rho0(self) -> np.ndarray:
+        """The initial filters' parameters, stacked as the CCP variables."""
+        return np.concatenate([self.initial.rho(a.name) for a in self.designed])
+
+    def bank(self, rho: np.ndarray) -> FilterBank:
+        """The filter bank of the stacked parameters ``rho``."""
+        bank = self.initial
+        for a, sl in zip(self.designed, self.problem.slices, strict=True):
+            bank = bank.with_rho(a.name, rho[sl])
+        return bank
+
+    def evaluate(self, bank: FilterBank | None, axes: Sequence[str]) -> Evaluation:
+        """Predicted metrics with ``bank`` (None = without filters) on the spectra grid."""
+        F = None if bank is None else bank.response(self.freq_hz, axes)
+        return evaluate(self.G_all, F, self.D_all, self.w, axes)
+
+
+def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> PreparedDesign:
+    """Validate the data, choose resonances, design the initial filters and build the CCP problem."""
     _check_frds(frds)
     nominal = frds[0]
     axes = nominal.axes
@@ -158,7 +182,6 @@ def design(
     w = scaling(spectra.spectra, config.scaling)
     resonances = _resonances(config, band.freq_hz, D_obj, axes, nominal)
     init = initial_bank(nominal, resonances, config)
-
     designed = tuple(
         DesignedAxis(name, axes.index(name), freqs, tuple(r.zeta for r in init.filters[name]))
         for name, freqs in resonances.items()
@@ -169,40 +192,51 @@ def design(
         for i, a in enumerate(designed):
             g = frd.response[:, a.index, a.index]
             ws, wu = sensitivity_weights(g, config.v_s, config.v_u)
-            loops.append(
-                LoopConstraints(m, i, frd.freq_hz, g, resonant_basis(frd.freq_hz, a.f_hz, a.zeta), ws, wu)
-            )
+            phi = resonant_basis(frd.freq_hz, a.f_hz, a.zeta)
+            loops.append(LoopConstraints(m, i, frd.freq_hz, g, phi, ws, wu))
     problem = build_problem(config.objective, designed, G_obj, D_obj, w, phi_obj, loops)
-    rho0 = np.concatenate([init.rho(a.name) for a in designed])
-    result = run_ccp(
-        problem, rho0, tolerance=config.tolerance, max_iterations=config.max_iterations, progress=progress
+    return PreparedDesign(
+        problem, init, designed, spectra.freq_hz, G_all, disturbance(G_all, spectra.spectra), w
     )
 
-    def bank_of(rho: np.ndarray) -> FilterBank:
-        bank = init
-        for a, sl in zip(designed, problem.slices, strict=True):
-            bank = bank.with_rho(a.name, rho[sl])
-        return bank
 
-    optimized = bank_of(result.rho)
+def design(
+    frds: Sequence[FRD],
+    spectra: Spectra,
+    config: DesignConfig,
+    progress: Callable[[Iterate], None] | None = None,
+) -> DesignResult:
+    """Run the whole design. Raises DataError/ConfigError on bad input; a failed optimization is
+    reported in ``result.ccp.status == "failed"`` with the best feasible filters found.
+    """
+    t0 = time.perf_counter()
+    prep = prepare(frds, spectra, config)
+    axes = frds[0].axes
+    result = run_ccp(
+        prep.problem,
+        prep.rho0,
+        tolerance=config.tolerance,
+        max_iterations=config.max_iterations,
+        progress=progress,
+    )
+    optimized = prep.bank(result.rho)
     cert_opt = certify_bank(frds, optimized)
-    if cert_opt.verdict == "unstable":  # fall back to the latest certified-stable iterate
+    if cert_opt.verdict == "unstable":  # fall back to the latest iterate the certificate accepts
         for rho in reversed(result.history[:-1]):
-            cert = certify_bank(frds, bank_of(rho))
+            cert = certify_bank(frds, prep.bank(rho))
             if cert.verdict != "unstable":
                 result.message += (
-                    f"; last iterate failed the MIMO certificate ({cert_opt.reason}), returned an earlier one"
+                    f"; the last iterate failed the MIMO certificate ({cert_opt.reason}), "
+                    "returned an earlier one"
                 )
-                optimized, cert_opt, result.rho = bank_of(rho), cert, rho
+                optimized, cert_opt, result.rho = prep.bank(rho), cert, rho
                 break
     metrics = {
-        "without": evaluate(G_all, None, disturbance(G_all, spectra.spectra), w, axes),
-        "initial": evaluate(
-            G_all, init.response(spectra.freq_hz, axes), disturbance(G_all, spectra.spectra), w, axes
-        ),
-        "optimized": evaluate(
-            G_all, optimized.response(spectra.freq_hz, axes), disturbance(G_all, spectra.spectra), w, axes
-        ),
+        "without": prep.evaluate(None, axes),
+        "initial": prep.evaluate(prep.initial, axes),
+        "optimized": prep.evaluate(optimized, axes),
     }
-    stability = {"initial": certify_bank(frds, init), "optimized": cert_opt}
-    return DesignResult(axes, init, optimized, metrics, stability, result, time.perf_counter() - t0, config)
+    stability = {"initial": certify_bank(frds, prep.initial), "optimized": cert_opt}
+    return DesignResult(
+        axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config
+    )

@@ -86,8 +86,13 @@ def _violated(viol: np.ndarray, tol: float, limit: int = 8, stencil: int = 1) ->
     padded = np.concatenate([[-np.inf], viol, [-np.inf]])
     peak = np.flatnonzero(bad & (padded[1:-1] >= padded[:-2]) & (padded[1:-1] >= padded[2:]))
     peak = peak[np.argsort(viol[peak])[::-1][:limit]]
-    around = (peak[:, None] + np.arange(-stencil, stencil + 1)[None, :]).ravel()
-    return np.unique(around[(around >= 0) & (around < viol.size)])
+    return _widen(peak, viol.size, stencil)
+
+
+def _widen(idx: np.ndarray, size: int, stencil: int) -> np.ndarray:
+    """``idx`` and its ``stencil`` neighbours on each side (within ``range(size)``)."""
+    around = (idx[:, None] + np.arange(-stencil, stencil + 1)[None, :]).ravel()
+    return np.unique(around[(around >= 0) & (around < size)])
 
 
 def solve_subproblem(
@@ -101,6 +106,7 @@ def solve_subproblem(
     window: float = 0.05,
     check_tol: float = 1e-8,
     max_rounds: int = 30,
+    stencil: int = 2,
 ) -> SubproblemSolution:
     """Maximize ``c @ x`` over all ``rows`` and ``cones`` (see the module docstring).
 
@@ -158,7 +164,10 @@ def solve_subproblem(
                 cone_sel[j] = np.union1d(cone_sel[j], new)
                 added += new.size
         if not added:
-            near = [sel[blk.b[sel] - blk.A[sel] @ x < window] for blk, sel in zip(rows, lin_sel, strict=True)]
+            near = [
+                _widen(sel[blk.b[sel] - blk.A[sel] @ x < window], blk.b.size, stencil)
+                for blk, sel in zip(rows, lin_sel, strict=True)
+            ]
             near_c = [
                 sel[(blk.r[sel] - np.linalg.norm(blk.M[sel] @ x + blk.m[sel], axis=1)) < window * blk.r[sel]]
                 for blk, sel in zip(cones, cone_sel, strict=True)
