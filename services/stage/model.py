@@ -1,0 +1,501 @@
+"""Reference model of the simulated 6-DOF scan stage, read from ``stage_fmu/stage.toml``.
+
+The same file feeds the FMU (``services.stage.fmu_build``); this module is the independent Python
+truth the FMU and the measurement service are checked against.
+
+Plant (axis order ``services.axes.AXES``, SI units: m, rad, N, N·m)::
+
+    M qdd = w,   w = allocation @ F + Fd + d                      applied wrench at the POC
+    etadd_k + 2 zeta_k omega_k etad_k + omega_k^2 eta_k = input_k . w
+    y = sensor @ (q + sum_k output_k eta_k)
+
+State vector (n = 12 + 2 n_modes)::
+
+    x = [q (6), qd (6), omega_1 eta_1 .. omega_m eta_m, etad_1 .. etad_m]
+
+(the modal positions are scaled by omega_k so that the modal blocks of A are balanced).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from services.axes import AXES
+
+N_AXES = len(AXES)
+
+# Permutation from axis order (x, y, theta_z, z, theta_x, theta_y) to the rigid-body order
+# (x, y, z, theta_x, theta_y, theta_z) in which the mass matrix is written.
+_AXIS_TO_BODY = (0, 1, 5, 2, 3, 4)
+
+
+def stage_fmu_dir() -> Path:
+    """Directory holding ``stage.toml``, the C source and the vendored FMI headers."""
+    return Path(__file__).resolve().parents[2] / "stage_fmu"
+
+
+def default_params_path() -> Path:
+    """Path of the default parameter file ``stage_fmu/stage.toml``."""
+    return stage_fmu_dir() / "stage.toml"
+
+
+def _ro(a: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    arr = np.array(a, dtype=float)
+    if arr.shape != shape:
+        raise ValueError(f"stage parameter {name!r} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"stage parameter {name!r} must be finite, got {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _num(v: Any, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ValueError(f"stage parameter {name!r} must be a number, got {v!r}")
+    x = float(v)
+    if not math.isfinite(x):
+        raise ValueError(f"stage parameter {name!r} must be finite, got {x}")
+    return x
+
+
+def _positive(v: Any, name: str) -> float:
+    x = _num(v, name)
+    if x <= 0.0:
+        raise ValueError(f"stage parameter {name!r} must be > 0, got {x}")
+    return x
+
+
+@dataclass(frozen=True, eq=False)
+class Mode:
+    """One flexible mode: frequency (Hz), relative damping, input/output participation (6,)."""
+
+    name: str
+    freq_hz: float
+    damping: float
+    input: np.ndarray
+    output: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class FloorVibration:
+    """Force-equivalent floor vibration: frequencies (n,) in Hz, amplitudes (n, 6) in N / N·m."""
+
+    freq_hz: np.ndarray
+    amplitude: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Ripple:
+    """Linear-motor force ripple with spatial period ``period_m`` (m) along x; vectors (6,)."""
+
+    period_m: float
+    sin1: np.ndarray
+    cos1: np.ndarray
+    sin2: np.ndarray
+    cos2: np.ndarray
+    profile: np.ndarray  # (4,): 1 + p1 xi + p2 xi^2 + p3 eta + p4 xi eta
+
+
+@dataclass(frozen=True, eq=False)
+class CableSlab:
+    """Position-dependent cable-slab wrench; every coefficient is a (6,) vector in N / N·m."""
+
+    offset: np.ndarray
+    linear_x: np.ndarray
+    quadratic_x: np.ndarray
+    linear_y: np.ndarray
+    period_m: float
+    periodic: np.ndarray
+    periodic_x: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Disturbances:
+    """The disturbance environment generated inside the FMU."""
+
+    scale: float
+    floor: FloorVibration
+    ripple: Ripple
+    cable: CableSlab
+
+
+@dataclass(frozen=True)
+class ScanRegion:
+    """One scan region: constant-velocity travel from ``x_start`` to ``x_end`` (m) at row ``y`` (m)."""
+
+    index: int
+    x_start: float
+    x_end: float
+    y: float
+
+
+@dataclass(frozen=True, eq=False)
+class ScanGeometry:
+    """Scan velocity (m/s), region length (m), row y positions (m), column x-centres (m)."""
+
+    velocity: float
+    region_length: float
+    rows_y: np.ndarray
+    columns_x: np.ndarray
+
+    def regions(self) -> tuple[ScanRegion, ...]:
+        """The scan regions, numbered from 1 row-major (rows outer, columns inner)."""
+        out = []
+        for yr in self.rows_y:
+            for xc in self.columns_x:
+                half = 0.5 * self.region_length
+                out.append(ScanRegion(len(out) + 1, float(xc - half), float(xc + half), float(yr)))
+        return tuple(out)
+
+
+@dataclass(frozen=True, eq=False)
+class StageParams:
+    """All physical parameters of the stage (see ``stage_fmu/stage.toml`` for meaning and units)."""
+
+    mass: float
+    inertia: np.ndarray  # (3,) Jxx, Jyy, Jzz about the CoG, kg·m²
+    cog_offset: np.ndarray  # (3,) CoG relative to the POC, body x, y, z, m
+    allocation: np.ndarray  # (6, 6) applied wrench per commanded wrench
+    sensor: np.ndarray  # (6, 6) measured pose per true pose
+    noise_std: np.ndarray  # (6,) m / rad
+    modes: tuple[Mode, ...]
+    stroke_x: np.ndarray  # (2,) m
+    stroke_y: np.ndarray  # (2,) m
+    scan: ScanGeometry
+    disturbance: Disturbances
+    source: Path | None = None
+
+    @property
+    def n_modes(self) -> int:
+        """Number of flexible modes."""
+        return len(self.modes)
+
+    @property
+    def n_states(self) -> int:
+        """Dimension of the continuous state (12 + 2 n_modes)."""
+        return 2 * N_AXES + 2 * len(self.modes)
+
+
+def _section(d: dict[str, Any], key: str) -> dict[str, Any]:
+    sec = d.get(key)
+    if not isinstance(sec, dict):
+        raise ValueError(f"stage parameter section [{key}] is missing")
+    return sec
+
+
+def _get(d: dict[str, Any], key: str, where: str) -> Any:
+    if key not in d:
+        raise ValueError(f"stage parameter {where}.{key} is missing")
+    return d[key]
+
+
+def parse_stage_params(data: dict[str, Any], source: Path | None = None) -> StageParams:
+    """Validate a parsed ``stage.toml`` mapping and return the parameters.
+
+    Raises ``ValueError`` naming the offending parameter (negative mass, zero damping, NaN, ...).
+    """
+    rigid = _section(data, "rigid")
+    mass = _positive(_get(rigid, "mass", "rigid"), "rigid.mass")
+    inertia = _ro(_get(rigid, "inertia", "rigid"), (3,), "rigid.inertia")
+    if np.any(inertia <= 0):
+        raise ValueError(f"stage parameter 'rigid.inertia' must be > 0, got {inertia.tolist()}")
+    cog = _ro(_get(rigid, "cog_offset", "rigid"), (3,), "rigid.cog_offset")
+
+    allocation = _ro(
+        _get(_section(data, "actuation"), "allocation", "actuation"), (6, 6), "actuation.allocation"
+    )
+    sensing = _section(data, "sensing")
+    sensor = _ro(_get(sensing, "sensor", "sensing"), (6, 6), "sensing.sensor")
+    noise_std = _ro(_get(sensing, "noise_std", "sensing"), (6,), "sensing.noise_std")
+    if np.any(noise_std < 0):
+        raise ValueError(f"stage parameter 'sensing.noise_std' must be >= 0, got {noise_std.tolist()}")
+
+    raw_modes = data.get("modes", [])
+    if not isinstance(raw_modes, list):
+        raise ValueError("stage parameter [[modes]] must be an array of tables")
+    modes = []
+    for k, m in enumerate(raw_modes, start=1):
+        where = f"modes[{k}]"
+        freq = _positive(_get(m, "freq_hz", where), f"{where}.freq_hz")
+        zeta = _num(_get(m, "damping", where), f"{where}.damping")
+        if not 0.0 < zeta < 1.0:
+            raise ValueError(f"stage parameter '{where}.damping' must be in (0, 1), got {zeta}")
+        modes.append(
+            Mode(
+                name=str(m.get("name", f"mode {k}")),
+                freq_hz=freq,
+                damping=zeta,
+                input=_ro(_get(m, "input", where), (6,), f"{where}.input"),
+                output=_ro(_get(m, "output", where), (6,), f"{where}.output"),
+            )
+        )
+
+    stroke = _section(data, "stroke")
+    stroke_x = _ro(_get(stroke, "x", "stroke"), (2,), "stroke.x")
+    stroke_y = _ro(_get(stroke, "y", "stroke"), (2,), "stroke.y")
+    for name, s in (("stroke.x", stroke_x), ("stroke.y", stroke_y)):
+        if not s[1] > s[0]:
+            raise ValueError(f"stage parameter {name!r} must be [min, max] with max > min, got {s.tolist()}")
+
+    scan_d = _section(data, "scan")
+    rows_y = np.array(_get(scan_d, "rows_y", "scan"), dtype=float)
+    cols_x = np.array(_get(scan_d, "columns_x", "scan"), dtype=float)
+    scan = ScanGeometry(
+        velocity=_positive(_get(scan_d, "velocity", "scan"), "scan.velocity"),
+        region_length=_positive(_get(scan_d, "region_length", "scan"), "scan.region_length"),
+        rows_y=_ro(rows_y, rows_y.shape, "scan.rows_y"),
+        columns_x=_ro(cols_x, cols_x.shape, "scan.columns_x"),
+    )
+
+    dist = _section(data, "disturbance")
+    floor_d = _section(dist, "floor")
+    ffreq = np.array(_get(floor_d, "freq_hz", "disturbance.floor"), dtype=float)
+    if ffreq.ndim != 1 or ffreq.size < 1:
+        raise ValueError("stage parameter 'disturbance.floor.freq_hz' must be a non-empty list")
+    ffreq = _ro(ffreq, ffreq.shape, "disturbance.floor.freq_hz")
+    if np.any(ffreq < 0):
+        raise ValueError(f"stage parameter 'disturbance.floor.freq_hz' must be >= 0, got {ffreq.tolist()}")
+    floor = FloorVibration(
+        freq_hz=ffreq,
+        amplitude=_ro(
+            _get(floor_d, "amplitude", "disturbance.floor"), (ffreq.size, 6), "disturbance.floor.amplitude"
+        ),
+    )
+    rip = _section(dist, "ripple")
+    w = "disturbance.ripple"
+    ripple = Ripple(
+        period_m=_positive(_get(rip, "period_m", w), f"{w}.period_m"),
+        sin1=_ro(_get(rip, "sin1", w), (6,), f"{w}.sin1"),
+        cos1=_ro(_get(rip, "cos1", w), (6,), f"{w}.cos1"),
+        sin2=_ro(_get(rip, "sin2", w), (6,), f"{w}.sin2"),
+        cos2=_ro(_get(rip, "cos2", w), (6,), f"{w}.cos2"),
+        profile=_ro(_get(rip, "profile", w), (4,), f"{w}.profile"),
+    )
+    cab = _section(dist, "cable")
+    w = "disturbance.cable"
+    cable = CableSlab(
+        offset=_ro(_get(cab, "offset", w), (6,), f"{w}.offset"),
+        linear_x=_ro(_get(cab, "linear_x", w), (6,), f"{w}.linear_x"),
+        quadratic_x=_ro(_get(cab, "quadratic_x", w), (6,), f"{w}.quadratic_x"),
+        linear_y=_ro(_get(cab, "linear_y", w), (6,), f"{w}.linear_y"),
+        period_m=_positive(_get(cab, "period_m", w), f"{w}.period_m"),
+        periodic=_ro(_get(cab, "periodic", w), (6,), f"{w}.periodic"),
+        periodic_x=_ro(_get(cab, "periodic_x", w), (6,), f"{w}.periodic_x"),
+    )
+    disturbance = Disturbances(
+        scale=_num(_get(dist, "scale", "disturbance"), "disturbance.scale"),
+        floor=floor,
+        ripple=ripple,
+        cable=cable,
+    )
+    params = StageParams(
+        mass=mass,
+        inertia=inertia,
+        cog_offset=cog,
+        allocation=allocation,
+        sensor=sensor,
+        noise_std=noise_std,
+        modes=tuple(modes),
+        stroke_x=stroke_x,
+        stroke_y=stroke_y,
+        scan=scan,
+        disturbance=disturbance,
+        source=source,
+    )
+    if np.any(np.linalg.eigvalsh(mass_matrix(params)) <= 0):
+        raise ValueError(
+            "stage parameters rigid.mass/inertia/cog_offset give a mass matrix that is not positive definite"
+        )
+    return params
+
+
+def load_stage_params(path: Path | None = None) -> StageParams:
+    """Read and validate ``stage.toml`` (default: the repository's ``stage_fmu/stage.toml``)."""
+    p = Path(path) if path is not None else default_params_path()
+    with p.open("rb") as f:
+        data = tomllib.load(f)
+    return parse_stage_params(data, source=p.resolve())
+
+
+def mass_matrix(params: StageParams) -> np.ndarray:
+    """Rigid-body mass matrix (6, 6) at the POC in axis order (kg, kg·m, kg·m²).
+
+    With r the CoG offset and [r]x its cross-product matrix, in body order (v, omega)::
+
+        M = [[m I, -m [r]x], [m [r]x, J + m (|r|^2 I - r r^T)]]
+    """
+    m = params.mass
+    r = params.cog_offset
+    rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    J = np.diag(params.inertia) + m * (float(r @ r) * np.eye(3) - np.outer(r, r))
+    mb = np.block([[m * np.eye(3), -m * rx], [m * rx, J]])
+    p = list(_AXIS_TO_BODY)
+    return mb[np.ix_(p, p)]
+
+
+def plant_state_space(params: StageParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous-time plant ``(A, B, C, D)`` from inputs ``[F (6), Fd (6)]`` to measured ``y`` (6).
+
+    Shapes: A (n, n), B (n, 12), C (6, n), D (6, 12) = 0 with n = 12 + 2 n_modes; state order as in
+    the module docstring. Units SI (m, rad, N, N·m, s). Disturbances and noise are not included.
+    """
+    n, nm = params.n_states, params.n_modes
+    minv = np.linalg.inv(mass_matrix(params))
+    A = np.zeros((n, n))
+    bw = np.zeros((n, 6))  # from the applied wrench w
+    A[0:6, 6:12] = np.eye(6)
+    bw[6:12, :] = minv
+    C = np.zeros((6, n))
+    C[:, 0:6] = params.sensor
+    for k, mode in enumerate(params.modes):
+        om = 2.0 * math.pi * mode.freq_hz
+        ip, iv = 12 + k, 12 + nm + k
+        A[ip, iv] = om
+        A[iv, ip] = -om
+        A[iv, iv] = -2.0 * mode.damping * om
+        bw[iv, :] = mode.input
+        C[:, ip] = params.sensor @ mode.output / om
+    B = np.hstack([bw @ params.allocation, bw])
+    D = np.zeros((6, 12))
+    return A, B, C, D
+
+
+def plant_discrete(params: StageParams, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation ``(Ad, Bd, C, D)`` of the plant for step ``h`` (s)."""
+    A, B, C, D = plant_state_space(params)
+    n, nu = B.shape
+    aug = np.zeros((n + nu, n + nu))
+    aug[:n, :n] = A * h
+    aug[:n, n:] = B * h
+    e = scipy.linalg.expm(aug)
+    return e[:n, :n], e[:n, n:], C, D
+
+
+def plant_frequency_response(params: StageParams, freq_hz: np.ndarray) -> np.ndarray:
+    """Exact frequency response (n_f, 6, 6) complex from commanded wrench F to measured y.
+
+    Entry ``[k, i, j]`` is the response of output ``AXES[i]`` to input ``AXES[j]`` at ``freq_hz[k]``
+    (Hz, must be non-zero: the rigid body is a double integrator). Units m/N, rad/(N·m), ...
+    """
+    f = np.asarray(freq_hz, dtype=float).reshape(-1)
+    if np.any(f == 0):
+        raise ValueError("plant_frequency_response: freq_hz must be non-zero (double integrator)")
+    s = 2j * math.pi * f
+    minv = np.linalg.inv(mass_matrix(params))
+    g = minv[None, :, :] / (s**2)[:, None, None]
+    for mode in params.modes:
+        om = 2.0 * math.pi * mode.freq_hz
+        den = s**2 + 2.0 * mode.damping * om * s + om**2
+        g = g + np.outer(mode.output, mode.input)[None, :, :] / den[:, None, None]
+    return np.einsum("ij,fjk,kl->fil", params.sensor, g, params.allocation)
+
+
+def normalized_position(params: StageParams, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised stroke coordinates ``(xi, eta)`` in [-1, 1] of POC positions x, y (m)."""
+    x0, x1 = params.stroke_x
+    y0, y1 = params.stroke_y
+    xi = (2.0 * np.asarray(x, dtype=float) - (x0 + x1)) / (x1 - x0)
+    eta = (2.0 * np.asarray(y, dtype=float) - (y0 + y1)) / (y1 - y0)
+    return xi, eta
+
+
+def ripple_force(params: StageParams, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Motor force ripple (..., 6) in N / N·m at POC positions x, y (m), unscaled."""
+    r = params.disturbance.ripple
+    x = np.asarray(x, dtype=float)
+    xi, eta = normalized_position(params, x, y)
+    p = r.profile
+    amp = 1.0 + p[0] * xi + p[1] * xi * xi + p[2] * eta + p[3] * xi * eta
+    th = 2.0 * math.pi * x / r.period_m
+    s, c = np.sin(th), np.cos(th)
+    s2, c2 = 2.0 * s * c, c * c - s * s
+    shape = s[..., None] * r.sin1 + c[..., None] * r.cos1 + s2[..., None] * r.sin2 + c2[..., None] * r.cos2
+    return amp[..., None] * shape
+
+
+def cable_force(params: StageParams, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Cable-slab wrench (..., 6) in N / N·m at POC positions x, y (m), unscaled."""
+    cb = params.disturbance.cable
+    x = np.asarray(x, dtype=float)
+    xi, eta = normalized_position(params, x, y)
+    per = np.sin(2.0 * math.pi * x / cb.period_m)
+    xi_, eta_, per_ = xi[..., None], eta[..., None], per[..., None]
+    return (
+        cb.offset
+        + cb.linear_x * xi_
+        + cb.quadratic_x * xi_ * xi_
+        + cb.linear_y * eta_
+        + (cb.periodic + cb.periodic_x * xi_) * per_
+    )
+
+
+_MASK64 = (1 << 64) - 1
+
+
+def _splitmix64(state: int) -> tuple[int, int]:
+    state = (state + 0x9E3779B97F4A7C15) & _MASK64
+    z = state
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return state, z ^ (z >> 31)
+
+
+def floor_phases(params: StageParams, seed: int) -> np.ndarray:
+    """Phases (n_floor, 6) in rad of the floor-vibration sinusoids for FMU parameter ``seed``.
+
+    Same stream as the C code: splitmix64 started at ``uint32(seed) ^ 0xD1B54A32D192ED03``.
+    """
+    state = ((seed & 0xFFFFFFFF) ^ 0xD1B54A32D192ED03) & _MASK64
+    n = params.disturbance.floor.freq_hz.size
+    out = np.empty((n, 6))
+    for k in range(n):
+        for j in range(6):
+            state, z = _splitmix64(state)
+            out[k, j] = 2.0 * math.pi * ((z >> 11) * 2.0**-53)
+    return out
+
+
+def floor_force(params: StageParams, t: np.ndarray, seed: int) -> np.ndarray:
+    """Floor-vibration wrench (..., 6) in N / N·m at times t (s), unscaled."""
+    fl = params.disturbance.floor
+    t = np.asarray(t, dtype=float)
+    ph = floor_phases(params, seed)
+    wt = 2.0 * math.pi * fl.freq_hz * t[..., None]  # (..., n)
+    a = fl.amplitude * np.cos(ph)
+    b = fl.amplitude * np.sin(ph)
+    return np.sin(wt) @ a + np.cos(wt) @ b
+
+
+def disturbance_wrench(
+    params: StageParams,
+    t: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    seed: int,
+    *,
+    floor: bool = True,
+    ripple: bool = True,
+    cable: bool = True,
+    scale: float | None = None,
+) -> np.ndarray:
+    """Total generated disturbance wrench (..., 6) in N / N·m at times t (s), POC positions x, y (m).
+
+    Mirrors the FMU's ``d`` output (per-source switches, global ``scale``, default from the file).
+    """
+    t = np.asarray(t, dtype=float)
+    shape = np.broadcast_shapes(t.shape, np.shape(x), np.shape(y))
+    d = np.zeros((*shape, 6))
+    if floor:
+        d = d + floor_force(params, np.broadcast_to(t, shape), seed)
+    if ripple:
+        d = d + ripple_force(params, np.broadcast_to(x, shape), np.broadcast_to(y, shape))
+    if cable:
+        d = d + cable_force(params, np.broadcast_to(x, shape), np.broadcast_to(y, shape))
+    return (params.disturbance.scale if scale is None else scale) * d
