@@ -11,10 +11,12 @@ Key expressions (``<id>`` is a stage id, e.g. ``s1``):
 Signal batch encoding (``stagehil.signals/1``), for subscribers that are not ours: the payload is
 a row-major ``(rows, len(columns))`` matrix of little-endian float64; the attachment is UTF-8
 JSON ``{"format": "stagehil.signals/1", "stage": id, "seq": n, "experiment": str, "rows": r,
-"columns": [...], "dropped": k}``. Columns, in order: ``t`` (stage time, s), ``reference.<axis>``,
-``error.<axis>``, ``plant_input.<axis>`` (the input of the open loop G, after the excitation is
-added), ``excitation.<axis>``, ``region`` (0 = none, 1..8) and ``phase`` (see ``PHASES``), with
-axes in ``services.axes.AXES`` order. Decode with
+"columns": [...], "dropped": k, "last": bool}``: ``seq`` counts every batch the stage produced
+(a gap means lost batches), ``dropped`` how many the publisher itself had to drop so far (slow
+subscriber), ``last`` marks the final batch of an experiment. Columns, in order: ``t`` (stage
+time, s), ``reference.<axis>``, ``error.<axis>``, ``plant_input.<axis>`` (the input of the open
+loop G, after the excitation is added), ``excitation.<axis>``, ``region`` (0 = none, 1..8) and
+``phase`` (see ``PHASES``), with axes in ``services.axes.AXES`` order. Decode with
 ``np.frombuffer(payload, "<f8").reshape(rows, len(columns))``.
 
 Commands take and return UTF-8 JSON: the reply is ``{"ok": true, ...}`` or ``{"ok": false,
@@ -98,7 +100,8 @@ class SignalBatch:
     seq: int
     experiment: str
     data: np.ndarray
-    dropped: int = 0  # batches the publisher dropped before this one (slow subscriber)
+    dropped: int = 0  # batches the publisher dropped so far (slow subscriber)
+    last: bool = False  # the final batch of the experiment
 
     def column(self, name: str) -> np.ndarray:
         """One column by name, (rows,)."""
@@ -127,6 +130,7 @@ def encode_signals(batch: SignalBatch) -> tuple[bytes, bytes]:
         "rows": data.shape[0],
         "columns": list(COLUMNS),
         "dropped": batch.dropped,
+        "last": batch.last,
     }
     return data.tobytes(), json.dumps(meta).encode()
 
@@ -151,6 +155,7 @@ def decode_signals(payload: bytes, attachment: bytes) -> SignalBatch:
         meta["experiment"],
         raw.reshape(meta["rows"], len(cols)),
         int(meta.get("dropped", 0)),
+        bool(meta.get("last", False)),
     )
 
 

@@ -8,6 +8,7 @@ named channels. They are saved as ``.npz`` (the keys of ARCHITECTURE.md), MATLAB
 from __future__ import annotations
 
 import csv
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -205,3 +206,11 @@ def read_csv(path: Path, sep: str) -> tuple[np.ndarray, np.ndarray, tuple[str, .
         raise DataError(f"{path}: every CSV row must have {len(header)} values")
     values = (table[:, 1::2] + 1j * table[:, 2::2]).reshape(len(body), len(rows), len(cols))
     return table[:, 0], values, rows, cols
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write ``data`` as JSON via a temporary file and rename, so a crash never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)

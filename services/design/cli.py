@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from services.datafile import write_json_atomic
 from services.design.ccp import Iterate
 from services.design.config import ConfigError, load_config
 from services.design.engine import design
@@ -21,14 +22,6 @@ def _progress(it: Iterate) -> None:
         f"rows {it.rows}{note}",
         flush=True,
     )
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write ``data`` as JSON via a temporary file and rename, so a crash never leaves half a file."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
 
 
 def run_design(

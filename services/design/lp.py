@@ -95,6 +95,18 @@ def _widen(idx: np.ndarray, size: int, stencil: int) -> np.ndarray:
     return np.unique(around[(around >= 0) & (around < size)])
 
 
+def _cone_slack(blk: ConeBlock, x: np.ndarray) -> np.ndarray:
+    """Relative slack ``(r - ||M x + m||) / r`` of every cone of the block."""
+    return (blk.r - np.linalg.norm(blk.M @ x + blk.m, axis=1)) / np.maximum(blk.r, 1e-300)
+
+
+def _add(mask: np.ndarray, idx: np.ndarray) -> int:
+    """Set ``mask[idx]``; return how many were not set before."""
+    new = int(np.count_nonzero(~mask[idx]))
+    mask[idx] = True
+    return new
+
+
 def solve_subproblem(
     c: np.ndarray,
     rows: list[RowBlock],
@@ -116,32 +128,41 @@ def solve_subproblem(
     infeasibility or fails.
     """
     n_x = c.size
-    lin_sel = []
+    # working sets as boolean masks, one per block
+    lin_mask = []
     for j, blk in enumerate(rows):
-        slack = blk.b - blk.A @ x_current
-        sel = np.arange(blk.b.size) if blk.keep_all else _pick(slack, k_smallest, window)
-        lin_sel.append(sel if warm is None else np.union1d(sel, warm.rows[j]))
-    cone_sel = []
+        mask = np.zeros(blk.b.size, dtype=bool)
+        mask[
+            np.arange(blk.b.size) if blk.keep_all else _pick(blk.b - blk.A @ x_current, k_smallest, window)
+        ] = True
+        if warm is not None:
+            mask[warm.rows[j]] = True
+        lin_mask.append(mask)
+    cone_mask = []
     for j, blk in enumerate(cones):
-        slack = blk.r - np.linalg.norm(blk.M @ x_current + blk.m, axis=1)
-        sel = _pick(slack / np.maximum(blk.r, 1e-300), k_smallest, window)
-        cone_sel.append(sel if warm is None else np.union1d(sel, warm.cones[j]))
+        mask = np.zeros(blk.r.size, dtype=bool)
+        mask[_pick(_cone_slack(blk, x_current), k_smallest, window)] = True
+        if warm is not None:
+            mask[warm.cones[j]] = True
+        cone_mask.append(mask)
 
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     settings.presolve_enable = False
     P = sp.csc_matrix((n_x, n_x))
     for rounds in range(1, max_rounds + 1):
-        A_parts = [blk.A[idx] for blk, idx in zip(rows, lin_sel, strict=True)]
-        b_parts = [blk.b[idx] for blk, idx in zip(rows, lin_sel, strict=True)]
+        A_parts = [blk.A[mask] for blk, mask in zip(rows, lin_mask, strict=True)]
+        b_parts = [blk.b[mask] for blk, mask in zip(rows, lin_mask, strict=True)]
         n_lin = sum(a.shape[0] for a in A_parts)
         cone_types: list = [clarabel.NonnegativeConeT(n_lin)] if n_lin else []
-        for blk, idx in zip(cones, cone_sel, strict=True):
-            for i in idx:
-                # s = b - A x in SOC(3): s = [r, M x + m] -> A = [0; -M], b = [r; m]
-                A_parts.append(np.vstack([np.zeros((1, n_x)), -blk.M[i]]))
-                b_parts.append(np.concatenate([[blk.r[i]], blk.m[i]]))
-                cone_types.append(clarabel.SecondOrderConeT(3))
+        for blk, mask in zip(cones, cone_mask, strict=True):
+            # s = b - A x in SOC(3): s = [r, M x + m] -> A = [0; -M], b = [r; m]
+            k = int(mask.sum())
+            A_c = np.zeros((k, 3, n_x))
+            A_c[:, 1:, :] = -blk.M[mask]
+            A_parts.append(A_c.reshape(-1, n_x))
+            b_parts.append(np.column_stack([blk.r[mask], blk.m[mask]]).ravel())
+            cone_types += [clarabel.SecondOrderConeT(3)] * k
         A = sp.csc_matrix(np.vstack(A_parts))
         b = np.concatenate(b_parts)
         solver = clarabel.DefaultSolver(P, -c, A, b, cone_types, settings)
@@ -151,26 +172,18 @@ def solve_subproblem(
             raise SubproblemError(status, f"Clarabel: {status} on {b.size} rows (working-set round {rounds})")
         x = np.asarray(sol.x)
         added = 0
-        for j, blk in enumerate(rows):
-            viol = blk.A @ x - blk.b
-            new = np.setdiff1d(_violated(viol, check_tol), lin_sel[j])
-            if new.size:
-                lin_sel[j] = np.union1d(lin_sel[j], new)
-                added += new.size
-        for j, blk in enumerate(cones):
-            viol = (np.linalg.norm(blk.M @ x + blk.m, axis=1) - blk.r) / np.maximum(blk.r, 1e-300)
-            new = np.setdiff1d(_violated(viol, check_tol), cone_sel[j])
-            if new.size:
-                cone_sel[j] = np.union1d(cone_sel[j], new)
-                added += new.size
+        for blk, mask in zip(rows, lin_mask, strict=True):
+            added += _add(mask, _violated(blk.A @ x - blk.b, check_tol))
+        for blk, mask in zip(cones, cone_mask, strict=True):
+            added += _add(mask, _violated(-_cone_slack(blk, x), check_tol))
         if not added:
-            near = [
-                _widen(sel[blk.b[sel] - blk.A[sel] @ x < window], blk.b.size, stencil)
-                for blk, sel in zip(rows, lin_sel, strict=True)
-            ]
-            near_c = [
-                sel[(blk.r[sel] - np.linalg.norm(blk.M[sel] @ x + blk.m[sel], axis=1)) < window * blk.r[sel]]
-                for blk, sel in zip(cones, cone_sel, strict=True)
-            ]
-            return SubproblemSolution(x, rounds, WorkingSet(tuple(near), tuple(near_c)))
+            near = tuple(
+                _widen(np.flatnonzero(mask & (blk.b - blk.A @ x < window)), blk.b.size, stencil)
+                for blk, mask in zip(rows, lin_mask, strict=True)
+            )
+            near_c = tuple(
+                np.flatnonzero(mask & (_cone_slack(blk, x) < window))
+                for blk, mask in zip(cones, cone_mask, strict=True)
+            )
+            return SubproblemSolution(x, rounds, WorkingSet(near, near_c))
     raise SubproblemError("MaxRounds", f"working set did not settle in {max_rounds} rounds")
