@@ -40,6 +40,112 @@ def _cmd_filters_export(args: argparse.Namespace) -> int:
     )
 
 
+def _cmd_stage_run(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    from services.stage.service import serve
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    serve(
+        args.id,
+        rate_hz=args.rate,
+        paced=args.paced,
+        mode=args.mode,
+        listen=tuple(args.listen),
+        connect=tuple(args.connect),
+        seed=args.seed,
+        noise=not args.no_noise,
+        disturbances=not args.no_disturbances,
+        batch_s=args.batch_ms / 1000.0,
+        stop=stop,
+    )
+    return 0
+
+
+def _cmd_measure(args: argparse.Namespace) -> int:
+    import json
+
+    import zenoh
+
+    from services import bus
+    from services.measure.campaign import measure_frd, measure_spectra, write_dataset
+    from services.measure.client import StageClient, StageError
+    from services.measure.excitation import default_frd_experiments
+
+    design = None
+    if getattr(args, "filter", None) is not None:
+        design = json.loads(args.filter.read_text())
+    with zenoh.open(bus.zenoh_config(args.mode, tuple(args.listen), tuple(args.connect))) as session:
+        client = StageClient(session, args.stage)
+        try:
+            client.wait_alive()
+            if args.measure_command == "frd":
+                result = measure_frd(client, default_frd_experiments(), args.timeout)
+                obj, sidecar = result.estimate.frd, result.sidecar(args.stage)
+            else:
+                result = measure_spectra(client, design, args.timeout)
+                obj, sidecar = result.spectra, result.sidecar(args.stage)
+        except StageError as exc:
+            print(f"stagehil measure: error: {exc}", file=sys.stderr)
+            return 1
+        finally:
+            client.close()
+    out = args.out
+    path = write_dataset(out.parent, out.stem, obj, sidecar)
+    print(f"{args.measure_command}: {result.stage_s:.1f} s stage time, {result.wall_s:.1f} s wall -> {path}")
+    return 0
+
+
+def _cmd_measure_serve(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    from services.measure.service import serve
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    serve(
+        args.stage,
+        args.data,
+        mode=args.mode,
+        listen=tuple(args.listen),
+        connect=tuple(args.connect),
+        stop=stop,
+    )
+    return 0
+
+
+def _add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
+    parser.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=default_mode,
+        help="zenoh session mode (behind a router use client)",
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to (repeatable)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every sub-command registered."""
     parser = argparse.ArgumentParser(prog="stagehil", description=__doc__)
@@ -81,6 +187,42 @@ def build_parser() -> argparse.ArgumentParser:
     example.add_argument("--out", type=Path, required=True, help="directory to write into")
     example.add_argument("--seed", type=int, default=0)
     example.set_defaults(func=_cmd_example)
+
+    stage = sub.add_parser("stage", help="the simulated stage service")
+    stage_sub = stage.add_subparsers(dest="stage_command", required=True)
+    run = stage_sub.add_parser(
+        "run", help="run a stage (FMU + controllers) behind Zenoh until SIGINT/SIGTERM"
+    )
+    run.add_argument("--id", required=True, help="stage id (key expressions stagehil/stage/<id>/...)")
+    run.add_argument("--paced", action="store_true", help="pace to the wall clock (default: free-running)")
+    run.add_argument("--rate", type=float, default=5000.0, help="loop rate in Hz (default 5000)")
+    run.add_argument("--seed", type=int, default=0, help="seed of the FMU's noise and disturbance phases")
+    run.add_argument("--no-noise", action="store_true", help="switch the sensor noise off")
+    run.add_argument("--no-disturbances", action="store_true", help="switch the generated disturbances off")
+    run.add_argument("--batch-ms", type=float, default=10.0, help="stage time per published batch (ms)")
+    _add_zenoh_arguments(run)
+    run.set_defaults(func=_cmd_stage_run)
+
+    measure = sub.add_parser("measure", help="measure FRD and error spectra on a running stage")
+    measure_sub = measure.add_subparsers(dest="measure_command", required=True)
+    m_frd = measure_sub.add_parser("frd", help="orthogonal multisine experiments -> FRD file")
+    m_spec = measure_sub.add_parser("spectra", help="an 8-region scan -> error spectra file")
+    m_spec.add_argument(
+        "--filter", type=Path, default=None, help="design result.json to install for the scan"
+    )
+    for p in (m_frd, m_spec):
+        p.add_argument("--stage", required=True, help="stage id")
+        p.add_argument(
+            "--out", type=Path, required=True, help="dataset .npz (a .json sidecar is written beside it)"
+        )
+        p.add_argument("--timeout", type=float, default=900.0, help="seconds to wait for one experiment")
+        _add_zenoh_arguments(p)
+        p.set_defaults(func=_cmd_measure)
+    m_serve = measure_sub.add_parser("serve", help="run the measurement service until SIGINT/SIGTERM")
+    m_serve.add_argument("--stage", required=True, help="stage id")
+    m_serve.add_argument("--data", type=Path, required=True, help="data directory for the datasets")
+    _add_zenoh_arguments(m_serve)
+    m_serve.set_defaults(func=_cmd_measure_serve)
 
     fmu = sub.add_parser("fmu", help="the stage plant FMU")
     fmu_sub = fmu.add_subparsers(dest="fmu_command", required=True)

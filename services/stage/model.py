@@ -22,7 +22,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.linalg
@@ -499,3 +499,84 @@ def disturbance_wrench(
     if cable:
         d = d + cable_force(params, np.broadcast_to(x, shape), np.broadcast_to(y, shape))
     return (params.disturbance.scale if scale is None else scale) * d
+
+
+class _DiscreteController(Protocol):
+    rate_hz: float
+
+    def response(self, freq_hz: np.ndarray) -> np.ndarray: ...  # (n_f, 6) diagonal, complex
+
+    def state_space(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+def sampled_plant_response(params: StageParams, freq_hz: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Exact sampled plant ``P(e^{jwT})`` (n_f, 6, 6) complex from the commanded wrench F, held by a
+    zero-order hold over each sample interval ``T = 1 / rate_hz``, to the sampled measured y.
+
+    ``P(z) = C (z I - Ad)^-1 Bd`` with ``(Ad, Bd)`` from :func:`plant_discrete`; ``y_{k+1}`` responds to
+    ``F_k`` (one sample of delay from the hold, no feedthrough). ``freq_hz`` (n_f,) in Hz, non-zero.
+    """
+    f = np.asarray(freq_hz, dtype=float).reshape(-1)
+    if np.any(f == 0):
+        raise ValueError("sampled_plant_response: freq_hz must be non-zero (double integrator)")
+    Ad, Bd, C, _ = plant_discrete(params, 1.0 / float(rate_hz))
+    Bf = Bd[:, :N_AXES]
+    z = np.exp(2j * math.pi * f / float(rate_hz))
+    n = Ad.shape[0]
+    out = np.empty((f.size, N_AXES, N_AXES), dtype=np.complex128)
+    for i0 in range(0, f.size, 512):  # batched solves of (z I - Ad) X = Bd (Ad is not diagonalizable)
+        zz = z[i0 : i0 + 512]
+        lhs = zz[:, None, None] * np.eye(n) - Ad[None, :, :]
+        x = np.linalg.solve(lhs, np.broadcast_to(Bf.astype(np.complex128), (zz.size, n, N_AXES)))
+        out[i0 : i0 + zz.size] = np.einsum("in,fnj->fij", C, x)
+    return out
+
+
+def sampled_open_loop(
+    params: StageParams, freq_hz: np.ndarray, rate_hz: float, controller: _DiscreteController
+) -> np.ndarray:
+    """Exact sampled open loop ``G(e^{jwT}) = P(e^{jwT}) C(e^{jwT})`` (n_f, 6, 6) complex, from the input
+    of G (``u_G``, error units) to the measured y, for the timing of ``services.stage.runner``: the
+    command computed from ``y_k`` is applied over ``[t_k, t_k+1)`` by the zero-order hold.
+
+    ``controller``: a discrete controller at ``rate_hz`` (``services.stage.controller.Controller``) whose
+    ``response`` gives the (n_f, 6) diagonal. ``freq_hz`` (n_f,) in Hz, non-zero.
+    """
+    if abs(float(controller.rate_hz) - float(rate_hz)) > 1e-9 * float(rate_hz):
+        raise ValueError(f"controller is discretized at {controller.rate_hz} Hz, not at rate_hz = {rate_hz}")
+    P = sampled_plant_response(params, freq_hz, rate_hz)
+    return P * controller.response(np.asarray(freq_hz, dtype=float).reshape(-1))[:, None, :]
+
+
+def closed_loop_matrix(
+    params: StageParams,
+    rate_hz: float,
+    controller: _DiscreteController,
+    filter_ss: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """State matrix of the discrete closed loop ``e = -y -> F -> C -> P -> y`` (the runner's timing).
+
+    ``filter_ss``: optional discrete state space ``(A, B, C, D)`` of the resonant filter slot (6 -> 6);
+    identity if ``None``. State order ``[plant (n_p), filter (n_f), controller (n_c)]``; the loop is
+    stable iff every eigenvalue lies strictly inside the unit circle.
+    """
+    Ad, Bd, Cp, _ = plant_discrete(params, 1.0 / float(rate_hz))
+    Bp = Bd[:, :N_AXES]
+    Ac, Bc, Cc, Dc = controller.state_space()
+    if filter_ss is None:
+        Af, Bf, Cf, Df = np.zeros((0, 0)), np.zeros((0, N_AXES)), np.zeros((N_AXES, 0)), np.eye(N_AXES)
+    else:
+        Af, Bf, Cf, Df = (np.asarray(m, dtype=float) for m in filter_ss)
+    n_p, n_f, n_c = Ad.shape[0], Af.shape[0], Ac.shape[0]
+    # e = -Cp x;  v = Cf xf + Df e;  u = Cc xc + Dc v
+    A = np.zeros((n_p + n_f + n_c,) * 2)
+    p, fl, c = slice(0, n_p), slice(n_p, n_p + n_f), slice(n_p + n_f, n_p + n_f + n_c)
+    A[p, p] = Ad - Bp @ Dc @ Df @ Cp
+    A[p, fl] = Bp @ Dc @ Cf
+    A[p, c] = Bp @ Cc
+    A[fl, p] = -Bf @ Cp
+    A[fl, fl] = Af
+    A[c, p] = -Bc @ Df @ Cp
+    A[c, fl] = Bc @ Cf
+    A[c, c] = Ac
+    return A

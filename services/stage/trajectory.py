@@ -1,0 +1,293 @@
+"""Reference trajectories the HIL loop executes sample by sample: the 8-region scan and holds.
+
+Scan (journal Fig. 2; geometry from ``stage.toml [scan]``): from the current position a point-to-point
+``step`` to the start of region 1, then for each region ``i = 1..8`` (row-major)::
+
+    accelerate   0 -> v along +x in accel_time_s, velocity 3 tau^2 - 2 tau^3 (acceleration continuous,
+                 zero at both ends; peak 1.5 v / accel_time_s)
+    constant     v, over a run-in of run_in_s * v before the region plus the region itself
+                 (region_length / v), so the last 0.5 s of the constant phase lie inside the region
+                 and start run_in_s + (region_length / v - 0.5) s after the acceleration ends.
+                 The region alone (0.6 s at 0.5 m/s) leaves only 0.1 s to settle; with the default
+                 run-in of 0.4 s the acceleration transient left at the window start (the slowest
+                 axis, theta_z at 20 Hz bandwidth) is below 1 % of the disturbance-driven error.
+    decelerate   v -> 0, mirror of the acceleration
+    step         to the start of the next region's acceleration (all six axes), quintic
+                 10 tau^3 - 15 tau^4 + 6 tau^5 (zero velocity and acceleration at both ends), duration
+                 from the step's peak acceleration / velocity limits
+
+and a final ``idle`` hold of final_settle_s. Labels: the accelerate / constant / decelerate phases and the
+step *after* region ``i`` carry region ``i`` (the step to region 1 carries 0, as does the final hold);
+``phase`` indexes ``services.bus.PHASES``. Axes other than x and y are brought to 0 by the first step.
+
+Sampling: ``reference[k]`` is the position at ``t_k = k / rate_hz`` (relative to the plan start);
+``acceleration[k]`` is the *mean* reference acceleration over ``[t_k, t_k+1)``, ``(v(t_k+1) - v(t_k)) /
+T`` — with the zero-order hold of the loop, ``M acceleration[k]`` held over the interval reproduces the
+reference velocity of the rigid body exactly at every sample, and its position within ``T^2 a_peak / 12``
+(the jerk term; exact again wherever the acceleration returns to zero, e.g. in the constant phases).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.bus import PHASES
+from services.stage.model import N_AXES, StageParams
+
+PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
+_QUINTIC_PEAK_ACC = 10.0 / math.sqrt(3.0)  # max |s''| of 10 t^3 - 15 t^4 + 6 t^5 on [0, 1]
+_QUINTIC_PEAK_VEL = 1.875  # max |s'|
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """What the loop executes, sample by sample at ``rate_hz`` (Hz); arrays are read-only copies.
+
+    ``reference`` (n, 6) position (m, rad) in axis order; ``acceleration`` (n, 6) mean reference
+    acceleration over each sample interval (for the mass feedforward); ``excitation`` (n, 6) added at the
+    input of G (error units); ``region`` (n,) int, 0 = none, 1..8; ``phase`` (n,) int into
+    ``services.bus.PHASES``.
+    """
+
+    name: str
+    rate_hz: float
+    reference: np.ndarray
+    acceleration: np.ndarray
+    excitation: np.ndarray
+    region: np.ndarray
+    phase: np.ndarray
+
+    def __post_init__(self) -> None:
+        rate = float(self.rate_hz)
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"Plan {self.name!r}: rate_hz must be a finite number > 0, got {self.rate_hz!r}")
+        object.__setattr__(self, "rate_hz", rate)
+        n = None
+        for key in ("reference", "acceleration", "excitation"):
+            a = np.array(getattr(self, key), dtype=float)
+            if a.ndim != 2 or a.shape[1] != N_AXES or (n is not None and a.shape[0] != n):
+                want = f"({n if n is not None else 'n'}, {N_AXES})"
+                raise ValueError(f"Plan {self.name!r}: {key} must have shape {want}, got {a.shape}")
+            n = a.shape[0]
+            bad = np.argwhere(~np.isfinite(a))
+            if bad.size:
+                i, j = bad[0]
+                raise ValueError(f"Plan {self.name!r}: {key} is not finite at sample {i}, axis {j}")
+            a.setflags(write=False)
+            object.__setattr__(self, key, a)
+        for key, hi in (("region", None), ("phase", len(PHASES) - 1)):
+            raw = np.asarray(getattr(self, key))
+            a = raw.astype(np.int64)
+            if a.shape != (n,) or not np.array_equal(a, raw):
+                raise ValueError(f"Plan {self.name!r}: {key} must be ({n},) integers, got shape {raw.shape}")
+            if a.size and (a.min() < 0 or (hi is not None and a.max() > hi)):
+                raise ValueError(f"Plan {self.name!r}: {key} values must be in [0, {hi or 'n_regions'}]")
+            a.setflags(write=False)
+            object.__setattr__(self, key, a)
+
+    @property
+    def n(self) -> int:
+        """Number of samples."""
+        return int(self.reference.shape[0])
+
+    @property
+    def duration_s(self) -> float:
+        """Duration ``n / rate_hz`` (s)."""
+        return self.n / self.rate_hz
+
+    @property
+    def t(self) -> np.ndarray:
+        """Sample times relative to the plan start (n,), s."""
+        return np.arange(self.n) / self.rate_hz
+
+
+@dataclass(frozen=True)
+class ScanProfile:
+    """Timing of the scan: ``accel_time_s`` of each 0 <-> v ramp; ``run_in_s`` of constant velocity before
+    each region (settling); step limits ``step_acceleration`` (m/s²) and ``step_velocity`` (m/s) with a
+    shortest step of ``min_step_s``; ``final_settle_s`` of hold at the end."""
+
+    accel_time_s: float = 0.15
+    run_in_s: float = 0.4
+    step_acceleration: float = 5.0
+    step_velocity: float = 2.0
+    min_step_s: float = 0.1
+    final_settle_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        for key in ("accel_time_s", "step_acceleration", "step_velocity", "min_step_s"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"ScanProfile.{key} must be > 0, got {v!r}")
+        for key in ("run_in_s", "final_settle_s"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"ScanProfile.{key} must be >= 0, got {v!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class _Segment:
+    t0: float
+    duration: float
+    kind: str  # accel | const | decel | move | hold
+    phase: str
+    region: int
+    p0: np.ndarray  # (6,)
+    vec: np.ndarray  # (6,): velocity (accel/const/decel) or displacement (move)
+
+    def end(self) -> np.ndarray:
+        T, v = self.duration, self.vec
+        return {
+            "accel": self.p0 + 0.5 * T * v,
+            "const": self.p0 + T * v,
+            "decel": self.p0 + 0.5 * T * v,
+            "move": self.p0 + v,
+            "hold": self.p0,
+        }[self.kind]
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity (m, m/s) (len(t), 6) at absolute times t within the segment."""
+        T = self.duration
+        tau = np.clip((t - self.t0) / T, 0.0, 1.0)[:, None]
+        v = self.vec[None, :]
+        if self.kind == "accel":
+            return self.p0 + v * T * (tau**3 - 0.5 * tau**4), v * (3 * tau**2 - 2 * tau**3)
+        if self.kind == "decel":
+            return self.p0 + v * T * (tau - tau**3 + 0.5 * tau**4), v * (1 - 3 * tau**2 + 2 * tau**3)
+        if self.kind == "const":
+            return self.p0 + v * T * tau, np.broadcast_to(v, (tau.shape[0], N_AXES))
+        if self.kind == "move":
+            s = tau**3 * (10 - 15 * tau + 6 * tau**2)
+            ds = 30 * tau**2 * (1 - tau) ** 2 / T
+            return self.p0 + v * s, v * ds
+        return np.broadcast_to(self.p0, (tau.shape[0], N_AXES)).copy(), np.zeros((tau.shape[0], N_AXES))
+
+
+def _move_time(d: np.ndarray, profile: ScanProfile) -> float:
+    """Duration (s) of a quintic move by ``d`` (6,) within the step limits (largest axis sets the pace)."""
+    dmax = float(np.max(np.abs(d)))
+    return max(
+        profile.min_step_s,
+        math.sqrt(_QUINTIC_PEAK_ACC * dmax / profile.step_acceleration),
+        _QUINTIC_PEAK_VEL * dmax / profile.step_velocity,
+    )
+
+
+def _sample(name: str, rate_hz: float, segments: list[_Segment]) -> Plan:
+    total = segments[-1].t0 + segments[-1].duration
+    n = math.floor(total * rate_hz + 1e-9) + 1
+    t = np.arange(n + 1) / rate_hz  # one extra point for the mean acceleration of the last interval
+    pos = np.empty((n + 1, N_AXES))
+    vel = np.empty((n + 1, N_AXES))
+    region = np.zeros(n + 1, dtype=np.int64)
+    phase = np.zeros(n + 1, dtype=np.int64)
+    starts = np.array([s.t0 for s in segments])
+    idx = np.clip(np.searchsorted(starts, t + 1e-12, side="right") - 1, 0, len(segments) - 1)
+    for j, seg in enumerate(segments):
+        sel = idx == j
+        if np.any(sel):
+            pos[sel], vel[sel] = seg.evaluate(t[sel])
+            region[sel] = seg.region
+            phase[sel] = PHASE_INDEX[seg.phase]
+    acc = np.diff(vel, axis=0) * rate_hz
+    return Plan(name, rate_hz, pos[:n], acc, np.zeros((n, N_AXES)), region[:n], phase[:n])
+
+
+def scan_plan(
+    params: StageParams, rate_hz: float, start: np.ndarray, profile: ScanProfile | None = None
+) -> Plan:
+    """The 8-region scan (module docstring) from ``start`` (6,) (m, rad), sampled at ``rate_hz`` (Hz).
+
+    Raises ``ValueError`` if the scan would leave the stroke of ``stage.toml``.
+    """
+    profile = profile or ScanProfile()
+    start = np.asarray(start, dtype=float).reshape(N_AXES)
+    if not np.all(np.isfinite(start)):
+        raise ValueError(f"scan_plan: start must be finite, got {start.tolist()}")
+    v = params.scan.velocity
+    vel = np.zeros(N_AXES)
+    vel[0] = v
+    Ta = profile.accel_time_s
+    segs: list[_Segment] = []
+    t = 0.0
+    p = start.copy()
+
+    def add(duration: float, kind: str, phase: str, region: int, vec: np.ndarray) -> None:
+        nonlocal t, p
+        seg = _Segment(t, duration, kind, phase, region, p.copy(), vec)
+        segs.append(seg)
+        t += duration
+        p = seg.end()
+
+    prev_region = 0
+    for reg in params.scan.regions():
+        x_const = reg.x_start - profile.run_in_s * v
+        target = np.zeros(N_AXES)
+        target[0], target[1] = x_const - 0.5 * v * Ta, reg.y
+        d = target - p
+        add(_move_time(d, profile), "move", "step", prev_region, d)
+        add(Ta, "accel", "accelerate", reg.index, vel)
+        add((reg.x_end - x_const) / v, "const", "constant", reg.index, vel)
+        add(Ta, "decel", "decelerate", reg.index, vel)
+        prev_region = reg.index
+    if profile.final_settle_s > 0:
+        add(profile.final_settle_s, "hold", "idle", 0, np.zeros(N_AXES))
+    plan = _sample("scan", float(rate_hz), segs)
+    for ax, (lo, hi) in ((0, params.stroke_x), (1, params.stroke_y)):
+        r = plan.reference[:, ax]
+        if r.min() < lo - 1e-12 or r.max() > hi + 1e-12:
+            raise ValueError(
+                f"scan_plan: the scan leaves the stroke along axis {ax} ([{r.min():.4f}, {r.max():.4f}] m, "
+                f"stroke [{lo}, {hi}] m); reduce ScanProfile.run_in_s or accel_time_s"
+            )
+    return plan
+
+
+def hold_plan(name: str, rate_hz: float, position: np.ndarray, excitation: np.ndarray) -> Plan:
+    """Hold ``position`` (6,) while injecting ``excitation`` (n, 6) at the input of G; phase "excite"."""
+    exc = np.asarray(excitation, dtype=float)
+    if exc.ndim != 2 or exc.shape[1] != N_AXES:
+        raise ValueError(f"hold_plan: excitation must have shape (n, {N_AXES}), got {exc.shape}")
+    n = exc.shape[0]
+    pos = np.broadcast_to(np.asarray(position, dtype=float).reshape(N_AXES), (n, N_AXES))
+    return Plan(
+        name,
+        rate_hz,
+        pos,
+        np.zeros((n, N_AXES)),
+        exc,
+        np.zeros(n, dtype=np.int64),
+        np.full(n, PHASE_INDEX["excite"], dtype=np.int64),
+    )
+
+
+def idle_plan(name: str, rate_hz: float, position: np.ndarray, duration_s: float) -> Plan:
+    """Hold ``position`` (6,) for ``duration_s`` (s) without excitation; phase "idle"."""
+    n = max(1, round(duration_s * rate_hz))
+    pos = np.broadcast_to(np.asarray(position, dtype=float).reshape(N_AXES), (n, N_AXES))
+    z = np.zeros((n, N_AXES))
+    return Plan(name, rate_hz, pos, z, z, np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64))
+
+
+def region_windows(plan: Plan, last_s: float = 0.5) -> list[tuple[int, int, int]]:
+    """``(region, start, stop)`` sample ranges of the last ``last_s`` (s) of each region's constant phase,
+    in region order. Raises ``ValueError`` if a constant phase is shorter than ``last_s``."""
+    n_win = round(last_s * plan.rate_hz)
+    const = plan.phase == PHASE_INDEX["constant"]
+    out = []
+    for reg in np.unique(plan.region[const & (plan.region > 0)]):
+        idx = np.nonzero(const & (plan.region == reg))[0]
+        # the last contiguous run of this region's constant phase
+        breaks = np.nonzero(np.diff(idx) != 1)[0]
+        run = idx[breaks[-1] + 1 :] if breaks.size else idx
+        if run.size < n_win:
+            raise ValueError(
+                f"region_windows: region {int(reg)} has {run.size / plan.rate_hz:.3f} s of constant "
+                f"velocity, shorter than last_s = {last_s} s"
+            )
+        stop = int(run[-1]) + 1
+        out.append((int(reg), stop - n_win, stop))
+    return out

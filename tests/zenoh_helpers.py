@@ -1,0 +1,107 @@
+"""Test helpers for real Zenoh sessions on loopback and service processes started for real."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from services import bus
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def client_session(*ports: int) -> zenoh.Session:
+    """A peer session connected to the given loopback ports, multicast scouting off."""
+    return zenoh.open(bus.zenoh_config("peer", connect=[f"tcp/127.0.0.1:{p}" for p in ports]))
+
+
+def start_service(*args: str, log_path: Path) -> subprocess.Popen:
+    """``python -m services.cli <args>`` as a separate process (its output to ``log_path``)."""
+    log = open(log_path, "w")  # noqa: SIM115 - the process owns it until it exits
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env={**os.environ},
+    )
+
+
+def stop_service(proc: subprocess.Popen, timeout: float = 5.0) -> float:
+    """SIGTERM, then the seconds it took to exit (kills it and raises if it takes longer)."""
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"service did not exit within {timeout} s of SIGTERM") from None
+    return time.monotonic() - t0
+
+
+def wait_alive(session: zenoh.Session, key: str, timeout: float = 60.0) -> None:
+    """Wait until the liveliness token ``key`` is visible."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        replies = list(session.liveliness().get(key, timeout=1.0))
+        if any(r.ok is not None for r in replies):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"no liveliness token {key} within {timeout} s")
+
+
+def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout: float = 20.0) -> dict:
+    """One JSON query; returns the decoded reply (raises if there is none)."""
+    replies = list(session.get(key, payload=bus.encode_json(payload or {}), timeout=timeout))
+    for r in replies:
+        if r.ok is not None:
+            return bus.decode_json(r.ok.payload.to_bytes(), key)
+    raise AssertionError(f"no reply from {key}: {[str(r.err.payload.to_string()) for r in replies if r.err]}")
+
+
+class BatchCollector:
+    """Subscribes to a stage's signals and keeps every decoded batch."""
+
+    def __init__(self, session: zenoh.Session, stage_id: str) -> None:
+        self.batches: list[bus.SignalBatch] = []
+        self._cond = threading.Condition()
+        self._sub = session.declare_subscriber(bus.signals_key(stage_id), self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        batch = bus.decode_signals(sample.payload.to_bytes(), sample.attachment.to_bytes())
+        with self._cond:
+            self.batches.append(batch)
+            self._cond.notify_all()
+
+    def wait_last(self, experiment: str, timeout: float) -> list[bus.SignalBatch]:
+        """Block until the batch flagged ``last`` of ``experiment`` arrived; return its batches."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not any(b.last and b.experiment == experiment for b in self.batches):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(
+                        f"experiment {experiment} did not finish within {timeout} s "
+                        f"({len(self.batches)} batches received)"
+                    )
+                self._cond.wait(left)
+            return [b for b in self.batches if b.experiment == experiment]
+
+    def close(self) -> None:
+        self._sub.undeclare()
