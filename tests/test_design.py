@@ -30,6 +30,12 @@ def result(example, config):
     return design([frd], spectra, config)
 
 
+# |w_s| above the sensitivity peak is v_s min|1 + G_kk|; the engine takes that minimum on the FRD grid
+# densified at the filter peaks (G interpolated), which can sit a hair below the minimum on the FRD
+# lines used here: hence a 1e-6 tolerance on the gain ratio.
+GAIN_TOL = 1e-6
+
+
 def _true_constraint_margins(frd: FRD, bank, v_s: float):
     """Independent check of journal (11)/(22)/(23) and (12) in angle form, per designed axis."""
     F = bank.response(frd.freq_hz, frd.axes)
@@ -63,7 +69,7 @@ def test_every_accepted_iterate_satisfies_the_true_constraints(example, result, 
         for axis, (gain_ratio, phase) in _true_constraint_margins(
             frd, _bank(result, rho), config.v_s
         ).items():
-            assert gain_ratio >= 1 - 1e-9, axis
+            assert gain_ratio >= 1 - GAIN_TOL, axis
             assert phase <= np.pi / 2 + 1e-9, axis
 
 
@@ -77,7 +83,7 @@ def test_infeasible_initial_design_is_repaired(example, result, config):
     assert res.ccp.iterations[0].note == "initial (infeasible)"
     for rho in res.ccp.history:
         for gain_ratio, phase in _true_constraint_margins(frd, _bank(res, rho), config.v_s).values():
-            assert gain_ratio >= 1 - 1e-9 and phase <= np.pi / 2 + 1e-9
+            assert gain_ratio >= 1 - GAIN_TOL and phase <= np.pi / 2 + 1e-9
     assert res.metrics["optimized"].fro_integral == pytest.approx(
         result.metrics["optimized"].fro_integral, rel=1e-4
     )
@@ -120,7 +126,7 @@ def test_row_l1_objective(example, config):
     assert res.metrics["optimized"].fro_integral < res.metrics["without"].fro_integral
     for rho in res.ccp.history:
         for gain_ratio, phase in _true_constraint_margins(frd, _bank(res, rho), config.v_s).values():
-            assert gain_ratio >= 1 - 1e-9 and phase <= np.pi / 2 + 1e-9
+            assert gain_ratio >= 1 - GAIN_TOL and phase <= np.pi / 2 + 1e-9
 
 
 def test_lower_bound_cone(example, config):
@@ -146,7 +152,7 @@ def test_robust_design_with_two_frds(example, config):
     for rho in (res.ccp.history[1], res.ccp.history[-1]):
         for f in (frd, frd2):
             for gain_ratio, phase in _true_constraint_margins(f, _bank(res, rho), config.v_s).values():
-                assert gain_ratio >= 1 - 1e-9 and phase <= np.pi / 2 + 1e-9
+                assert gain_ratio >= 1 - GAIN_TOL and phase <= np.pi / 2 + 1e-9
     # the nominal-only design violates the second plant's constraints somewhere: robustness costs
     nominal = design([frd], spectra, config)
     worst = min(r for r, _ in _true_constraint_margins(frd2, nominal.optimized, config.v_s).values())
@@ -194,3 +200,26 @@ def test_working_set_lp_equals_the_full_lp(example, config, result):
         x, _ = _solve_step(problem, rho_k, None)
         gamma_full, _ = reference_step(problem, rho_k)
         assert x[-1] == pytest.approx(gamma_full, rel=1e-5)
+
+
+def test_coarse_frd_grid_is_densified_at_the_filter_peaks(example, config):
+    """With an FRD far coarser than the zeta = 0.01 peaks (300 log points), the constraints and the
+    certificate still hold on a fine grid of the exact loop (G interpolated between measured lines)."""
+    _, spectra = example
+    model = two_dof_model()
+    coarse = np.logspace(-1, np.log10(3000.0), 300)
+    frd = FRD(coarse, model.open_loop(coarse), model.axes, model.axes, source="coarse")
+    res = design([frd], spectra, config)
+    assert res.ccp.status == "converged" and res.stability["optimized"].verdict == "stable"
+    fine = np.union1d(
+        np.logspace(-1, np.log10(3000.0), 20000),
+        [
+            r.f_hz * (1 + 0.01 * d)
+            for rs in res.optimized.filters.values()
+            for r in rs
+            for d in np.linspace(-5, 5, 201)
+        ],
+    )
+    exact = FRD(fine, model.open_loop(fine), model.axes, model.axes, source="exact")
+    for gain_ratio, phase in _true_constraint_margins(exact, res.optimized, config.v_s).values():
+        assert gain_ratio >= 1 - 2e-3 and phase <= np.pi / 2 + 1e-3  # up to the interpolation error of G

@@ -7,6 +7,7 @@ filters (robust design).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ from services.design.initial import initial_filters
 from services.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
 from services.design.resonances import inverse_disturbance_spectrum, select_resonances
 from services.design.stability import StabilityCertificate, certify
-from services.filters import FilterBank, resonant_basis
+from services.filters import FilterBank, Resonance, resonant_basis
 from services.frd import FRD
 from services.spectra import Spectra, pair
 
@@ -123,16 +124,78 @@ def initial_bank(frd: FRD, resonances: dict[str, tuple[float, ...]], config: Des
     return FilterBank(tuple(pairs))
 
 
+def certification_grid(
+    frd: FRD,
+    resonances: Sequence[Resonance],
+    points_per_bandwidth: int = 8,
+    widths: float = 5.0,
+    points_per_decade: int = 100,
+) -> np.ndarray:
+    """The FRD grid, densified where ``F`` changes faster than the FRD resolves.
+
+    A measured FRD is often coarser than a lightly damped filter peak (half-power bandwidth
+    ``2 zeta f_r``: 0.1 Hz at 5 Hz for ``zeta = 0.01``) or than the filter's skirts. The grid gets
+    ``points_per_decade`` log-spaced points over the FRD band and, where the FRD has fewer than
+    ``points_per_bandwidth`` lines per bandwidth, points across ``+- widths`` bandwidths of each
+    peak. ``F`` is known exactly there; ``G``, smooth, is interpolated (``FRD.at``). Returns the
+    sorted grid (Hz) inside the FRD band.
+    """
+    f = frd.freq_hz
+    lo = max(f[0], 1e-6)
+    extra = [
+        f,
+        np.logspace(np.log10(lo), np.log10(f[-1]), max(2, int(points_per_decade * np.log10(f[-1] / lo)))),
+    ]
+    for r in resonances:
+        bandwidth = 2.0 * r.zeta * r.f_hz
+        i = int(np.clip(np.searchsorted(f, r.f_hz), 1, f.size - 1))
+        if f[i] - f[i - 1] > bandwidth / points_per_bandwidth:
+            n = int(2 * widths * points_per_bandwidth) + 1
+            extra.append(r.f_hz + bandwidth * np.linspace(-widths, widths, n))
+    grid = np.unique(np.concatenate(extra))
+    return grid[(grid >= f[0]) & (grid <= f[-1])]
+
+
+LOW_EXTENSION_DECADES = 3.0
+LOW_EXTENSION_T_TOL = 0.05
+
+
+def low_frequency_extension(frd: FRD, points: int = 200) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(freq_hz, G)`` below the lowest measured line, or None if the data does not justify it.
+
+    A motion loop with integral action has ``T -> I`` towards DC. If the FRD's lowest line already
+    shows it (``||T - I||_2 < LOW_EXTENSION_T_TOL``), ``G`` is extrapolated over three decades as
+    ``G(f_min) (f_min / f)^2`` (a loop gain rising at least that fast, i.e. ``T`` no further from
+    ``I`` than at ``f_min``), so the certificate can follow ``det(I + T(F - I)) ~ det F`` down to
+    where ``F = I``. Typical use: a measured FRD starting at its multisine's first line (0.5 Hz).
+    """
+    g0 = frd.response[0]
+    n = g0.shape[0]
+    T0 = np.linalg.solve(np.eye(n) + g0, g0)
+    if np.linalg.norm(T0 - np.eye(n), 2) >= LOW_EXTENSION_T_TOL or frd.freq_hz[0] <= 0:
+        return None
+    f = np.logspace(np.log10(frd.freq_hz[0]) - LOW_EXTENSION_DECADES, np.log10(frd.freq_hz[0]), points)[:-1]
+    return f, g0[None, :, :] * ((frd.freq_hz[0] / f) ** 2)[:, None, None]
+
+
 def certify_bank(frds: Sequence[FRD], bank: FilterBank) -> StabilityCertificate:
-    """Worst-case certificate over every FRD (each on its own grid)."""
+    """Worst-case certificate over every FRD (each on its own grid, densified at the resonances and,
+    where the data allows, extended below the lowest line: ``low_frequency_extension``)."""
     worst: StabilityCertificate | None = None
     rank = {"stable": 0, "inconclusive": 1, "unstable": 2}
     for i, frd in enumerate(frds):
-        cert = certify(frd.freq_hz, frd.response, bank.response(frd.freq_hz, frd.axes), frd.axes)
-        if len(frds) > 1:
-            cert = StabilityCertificate(
-                **{**cert.__dict__, "reason": f"FRD {i} ({frd.source}): {cert.reason}"}
+        grid = certification_grid(frd, [r for res in bank.filters.values() for r in res])
+        G = frd.at(grid)
+        low = low_frequency_extension(frd)
+        if low is not None:
+            grid, G = np.concatenate([low[0], grid]), np.concatenate([low[1], G])
+        cert = certify(grid, G, bank.response(grid, frd.axes), frd.axes)
+        if low is not None:
+            cert = dataclasses.replace(
+                cert, reason=f"{cert.reason} [G extrapolated below {frd.freq_hz[0]:.3g} Hz, where T ~ I]"
             )
+        if len(frds) > 1:
+            cert = dataclasses.replace(cert, reason=f"FRD {i} ({frd.source}): {cert.reason}")
         if worst is None or rank[cert.verdict] > rank[worst.verdict]:
             worst = cert
     assert worst is not None
@@ -190,10 +253,10 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
     loops = []
     for m, frd in enumerate(frds):
         for i, a in enumerate(designed):
-            g = frd.response[:, a.index, a.index]
+            grid = certification_grid(frd, init.filters[a.name])  # densified across this axis' peaks
+            g = frd.at(grid)[:, a.index, a.index]
             ws, wu = sensitivity_weights(g, config.v_s, config.v_u)
-            phi = resonant_basis(frd.freq_hz, a.f_hz, a.zeta)
-            loops.append(LoopConstraints(m, i, frd.freq_hz, g, phi, ws, wu))
+            loops.append(LoopConstraints(m, i, grid, g, resonant_basis(grid, a.f_hz, a.zeta), ws, wu))
     problem = build_problem(config.objective, designed, G_obj, D_obj, w, phi_obj, loops)
     return PreparedDesign(
         problem, init, designed, spectra.freq_hz, G_all, disturbance(G_all, spectra.spectra), w

@@ -30,7 +30,7 @@ from services.filters import FilterBank
 from services.measure.excitation import MultisineSpec
 from services.stage.model import closed_loop_matrix
 from services.stage.runner import LoopBatch, RunStats, StageLoop, filter_state_space
-from services.stage.trajectory import Plan, hold_plan, scan_plan
+from services.stage.trajectory import Plan, disturbance_period_s, hold_plan, synchronized_scan_plan
 
 log = logging.getLogger(__name__)
 COMMANDS = ("scan", "excite", "filter", "status")
@@ -117,6 +117,7 @@ class Experiment:
     id: str
     kind: str
     plan: Plan
+    t_start: float  # stage time (s) at which the plan starts
     state: str = "queued"  # queued | running | done | stopped | failed
     stats: RunStats | None = None
     error: str | None = None
@@ -159,6 +160,11 @@ class StageService:
     _counter: itertools.count = field(default_factory=itertools.count, init=False)
     _filter_json: dict | None = field(default=None, init=False)
 
+    @property
+    def sync_period_s(self) -> float:
+        """Scans start their regions on this grid of stage time (the floor vibration's period)."""
+        return disturbance_period_s(self.loop.params)
+
     def start(self) -> None:
         self.publisher = SignalPublisher(self.session, self.stage_id)
         self._queryables = [
@@ -198,10 +204,13 @@ class StageService:
         return handle
 
     def cmd_scan(self, request: dict) -> dict:
-        """Queue the 8-region scan from the current position."""
-        name = request.get("experiment")
-        plan = scan_plan(self.loop.params, self.loop.rate_hz, self._queued_end_position())
-        return self._enqueue("scan", plan, name)
+        """Queue the 8-region scan, its regions started on the floor vibration's period (so every
+        scan sees the same disturbance, apart from noise)."""
+        position, t_start = self._queued_end()
+        plan = synchronized_scan_plan(
+            self.loop.params, self.loop.rate_hz, position, t_start, self.sync_period_s
+        )
+        return self._enqueue("scan", plan, request.get("experiment"))
 
     def cmd_excite(self, request: dict) -> dict:
         """Queue an excitation experiment: ``{"spec": <stagehil.multisine/1>, "experiment": name?}``."""
@@ -215,7 +224,7 @@ class StageService:
         for j, axis in enumerate(spec.inputs):
             excitation[:, AXES.index(axis)] = signal[:, j]
         plan = hold_plan(
-            request.get("experiment") or "excite", self.loop.rate_hz, self._queued_end_position(), excitation
+            request.get("experiment") or "excite", self.loop.rate_hz, self._queued_end()[0], excitation
         )
         return self._enqueue("excite", plan, request.get("experiment"))
 
@@ -284,14 +293,18 @@ class StageService:
 
     # --- the worker ---------------------------------------------------------------------------
 
-    def _queued_end_position(self) -> np.ndarray:
+    def _queued_end(self) -> tuple[np.ndarray, float]:
+        """Position and stage time at which the next queued experiment will start."""
         with self._lock:
             pending = [e for e in self._history if e.state in ("queued", "running")]
-        return pending[-1].plan.reference[-1] if pending else self.loop.position
+        if not pending:
+            return self.loop.position, self.loop.t
+        last = pending[-1]
+        return last.plan.reference[-1], last.t_start + last.plan.n / last.plan.rate_hz
 
     def _enqueue(self, kind: str, plan: Plan, name: str | None) -> dict:
         exp_id = name or f"{kind}-{next(self._counter) + 1}"
-        exp = Experiment(exp_id, kind, plan)
+        exp = Experiment(exp_id, kind, plan, t_start=self._queued_end()[1])
         with self._lock:
             self._history.append(exp)
         self._jobs.put(exp)

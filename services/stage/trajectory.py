@@ -291,3 +291,68 @@ def region_windows(plan: Plan, last_s: float = 0.5) -> list[tuple[int, int, int]
         stop = int(run[-1]) + 1
         out.append((int(reg), stop - n_win, stop))
     return out
+
+
+def concatenate(name: str, plans: list[Plan]) -> Plan:
+    """The plans one after the other (same rate), as one plan called ``name``."""
+    rate = plans[0].rate_hz
+    if any(abs(p.rate_hz - rate) > 1e-9 * rate for p in plans):
+        raise ValueError("concatenate: plans have different rates")
+    return Plan(name, rate, *(np.concatenate([getattr(p, f) for p in plans]) for f in _FIELDS))
+
+
+_FIELDS = ("reference", "acceleration", "excitation", "region", "phase")
+
+
+def _slice(plan: Plan, start: int, stop: int | None, name: str) -> Plan:
+    return Plan(name, plan.rate_hz, *(getattr(plan, f)[start:stop] for f in _FIELDS))
+
+
+def disturbance_period_s(params: StageParams, max_period_s: float = 60.0) -> float:
+    """The common period (s) of the floor-vibration lines, ``1 / gcd(f_k)``: the smallest ``T`` with
+    every ``f_k T`` an integer. Raises ValueError if it exceeds ``max_period_s``."""
+    from fractions import Fraction
+
+    freqs = [Fraction(float(f)).limit_denominator(1000) for f in params.disturbance.floor.freq_hz]
+    if not freqs:
+        return 0.0  # nothing time-locked to synchronize with
+    gcd = Fraction(math.gcd(*(f.numerator for f in freqs)), math.lcm(*(f.denominator for f in freqs)))
+    period = float(1 / gcd)
+    if period > max_period_s:
+        raise ValueError(
+            f"floor vibration lines {[float(f) for f in freqs]} Hz have no common period "
+            f"below {max_period_s} s"
+        )
+    return period
+
+
+def synchronized_scan_plan(
+    params: StageParams,
+    rate_hz: float,
+    start: np.ndarray,
+    t_now: float,
+    period_s: float,
+    profile: ScanProfile | None = None,
+) -> Plan:
+    """The scan, its regions started on a grid of ``period_s`` of stage time, so that every scan
+    sees the same time-locked (floor) disturbance, as the position-locked ones repeat anyway.
+
+    ``start`` (6,) current position, ``t_now`` the stage time (s) at the plan's first sample. The plan:
+    the step from ``start`` to the first region's run-up point, an ``idle`` hold there until
+    ``t_now + elapsed`` is a multiple of ``period_s``, then the regions of :func:`scan_plan`.
+    """
+    approach = scan_plan(params, rate_hz, start, profile)
+    first = int(np.argmax(approach.phase == PHASE_INDEX["accelerate"]))
+    home = approach.reference[first]
+    regions = scan_plan(params, rate_hz, home, profile)
+    regions = _slice(regions, int(np.argmax(regions.phase == PHASE_INDEX["accelerate"])), None, "scan")
+    steps = round(period_s * rate_hz)
+    if steps and abs(steps - period_s * rate_hz) > 1e-6 * steps:
+        raise ValueError(f"synchronized_scan_plan: period {period_s} s is not a whole number of samples")
+    k_now = round(t_now * rate_hz)
+    wait = (-(k_now + first)) % steps if steps else 0
+    parts = [_slice(approach, 0, first, "approach")] if first else []
+    if wait:
+        parts.append(idle_plan("sync", rate_hz, home, wait / rate_hz))
+    parts.append(regions)
+    return concatenate("scan", parts)

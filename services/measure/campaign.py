@@ -1,0 +1,128 @@
+"""Measurement campaigns on a running stage: the FRD (orthogonal multisines) and the error spectra
+(an 8-region scan), and the dataset files they produce.
+
+A dataset is a ``.npz`` in the foundation's format plus a JSON sidecar (same name, ``.json``)
+saying how it was measured. Both are written atomically (temporary file, then rename).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.axes import AXES
+from services.datafile import write_json_atomic
+from services.frd import FRD
+from services.measure.client import StageClient
+from services.measure.excitation import MultisineSpec
+from services.measure.frd import FRDEstimate, estimate_frd
+from services.measure.spectra import scan_spectra
+from services.spectra import Spectra
+
+SCAN_DETREND = "linear"  # see services.measure.spectra: the quasi-static trend is not the filters' job
+
+
+@dataclass(frozen=True)
+class FRDMeasurement:
+    estimate: FRDEstimate
+    experiments: tuple[str, ...]
+    stage_s: float  # stage time spent
+    wall_s: float
+
+    def sidecar(self, stage: str) -> dict:
+        est = self.estimate
+        rel = est.std / np.maximum(np.abs(est.frd.response), 1e-300)
+        return {
+            "kind": "frd",
+            "stage": stage,
+            "experiments": list(self.experiments),
+            "periods": est.periods,
+            "stage_s": self.stage_s,
+            "wall_s": self.wall_s,
+            "lines": int(est.frd.n_f),
+            "band_hz": [float(est.frd.freq_hz[0]), float(est.frd.freq_hz[-1])],
+            "median_relative_std": float(np.median(rel)),
+            "method": "orthogonal multisines, G = Y U^-1 per line (closed-loop two-signal), period-averaged",
+        }
+
+
+@dataclass(frozen=True)
+class SpectraMeasurement:
+    spectra: Spectra
+    rms: np.ndarray  # (n_y, n_e) time-domain RMS of each window
+    experiment: str
+    filter: dict | None  # the design installed during the scan (None = no filter)
+    stage_s: float
+    wall_s: float
+
+    def sidecar(self, stage: str) -> dict:
+        return {
+            "kind": "spectra",
+            "stage": stage,
+            "experiment": self.experiment,
+            "stage_s": self.stage_s,
+            "wall_s": self.wall_s,
+            "regions": list(self.spectra.regions),
+            "outputs": list(self.spectra.outputs),
+            "rms_time": self.rms.tolist(),
+            "filter": self.filter,
+            "window": "rectangular, last 0.5 s of each region's constant-velocity segment",
+        }
+
+
+def measure_frd(
+    client: StageClient, specs: Sequence[MultisineSpec], timeout_s: float = 600.0
+) -> FRDMeasurement:
+    """Run one excitation experiment per spec (no resonant filter must be needed: G excludes F) and
+    estimate ``G`` from the plant input and output of all of them."""
+    t0 = time.perf_counter()
+    runs, names, stage_s = [], [], 0.0
+    for j, spec in enumerate(specs):
+        data = client.run(
+            "excite", {"spec": spec.to_json(), "experiment": f"frd-{int(time.time())}-{j + 1}"}, timeout_s
+        )
+        inputs = [AXES.index(a) for a in spec.inputs]
+        runs.append((data.plant_input[:, inputs], data.output))
+        names.append(data.experiment)
+        stage_s += data.t.size / data.rate_hz
+    estimate = estimate_frd(runs, specs, source=f"stage {client.stage_id}")
+    return FRDMeasurement(estimate, tuple(names), stage_s, time.perf_counter() - t0)
+
+
+def measure_spectra(
+    client: StageClient,
+    design: dict | None = None,
+    timeout_s: float = 600.0,
+    freq_hz: np.ndarray | None = None,
+) -> SpectraMeasurement:
+    """Scan the 8 regions (after installing ``design``'s filters, or clearing them) and return the
+    error spectra of the last 0.5 s of each region."""
+    t0 = time.perf_counter()
+    client.command("filter", design if design is not None else {"clear": True})
+    data = client.run("scan", {"experiment": f"scan-{int(time.time())}"}, timeout_s)
+    spectra, rms = scan_spectra(
+        data.t, data.error, data.region, data.phase, data.rate_hz, freq_hz=freq_hz, detrend=SCAN_DETREND
+    )
+    return SpectraMeasurement(
+        spectra, rms, data.experiment, design, data.t.size / data.rate_hz, time.perf_counter() - t0
+    )
+
+
+def write_dataset(directory: Path, name: str, obj: FRD | Spectra, sidecar: dict) -> Path:
+    """Write ``<directory>/<name>.npz`` and its ``.json`` sidecar atomically; returns the npz path."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{name}.npz"
+    obj.save(path)
+    write_json_atomic(path.with_suffix(".json"), {**sidecar, "file": path.name, "created": time.time()})
+    return path
+
+
+def load_sidecar(path: Path) -> dict:
+    """The sidecar of a dataset ``.npz``."""
+    return json.loads(Path(path).with_suffix(".json").read_text())

@@ -1,0 +1,169 @@
+"""The measurement service: drives a stage's experiments over Zenoh, writes datasets, announces them.
+
+Queryables ``stagehil/measure/<stage>/cmd/<name>`` (JSON in, JSON out):
+
+- ``frd``     ``{"name"?: str}``: measure the FRD with the default orthogonal multisines;
+- ``spectra`` ``{"name"?: str, "design"?: <stagehil.design/1>}``: scan (with the design's filters
+  installed, or none) and compute the error spectra;
+- ``status``  the jobs and their results.
+
+``frd``/``spectra`` reply at once with a job id; the job runs on a worker thread, one at a time.
+Each dataset is written to ``<data_dir>/<name>.npz`` + ``.json`` sidecar and announced on
+``stagehil/measure/<stage>/datasets`` as ``{"job", "kind", "name", "path"}``. A failed job (lost
+batches, a refused command) is reported in ``status`` with its reason; nothing partial is written.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services import bus
+from services.measure.campaign import measure_frd, measure_spectra, write_dataset
+from services.measure.client import StageClient
+from services.measure.excitation import default_frd_experiments
+
+log = logging.getLogger(__name__)
+COMMANDS = ("frd", "spectra", "status")
+
+
+@dataclass
+class Job:
+    id: str
+    kind: str
+    name: str
+    design: dict | None = None
+    state: str = "queued"  # queued | running | done | failed
+    path: str | None = None
+    error: str | None = None
+    summary: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "job": self.id,
+            "kind": self.kind,
+            "name": self.name,
+            "state": self.state,
+            "path": self.path,
+            "error": self.error,
+            **self.summary,
+        }
+
+
+class MeasureService:
+    """Zenoh front of the measurement campaigns for one stage."""
+
+    def __init__(self, session, stage_id: str, data_dir: Path, timeout_s: float = 900.0) -> None:
+        self.session, self.stage_id, self.data_dir, self.timeout_s = (
+            session,
+            stage_id,
+            Path(data_dir),
+            timeout_s,
+        )
+        self.client = StageClient(session, stage_id)
+        self._jobs: queue.Queue = queue.Queue()
+        self._all: dict[str, Job] = {}
+        self._lock = threading.Lock()
+        self._counter = itertools.count(1)
+        self._notices = session.declare_publisher(bus.measure_key(stage_id, "datasets"))
+        self._queryables = [
+            session.declare_queryable(bus.measure_key(stage_id, f"cmd/{c}"), self._handler(c))
+            for c in COMMANDS
+        ]
+        self._worker = threading.Thread(target=self._work, name=f"measure-{stage_id}", daemon=True)
+        self._worker.start()
+
+    def close(self) -> None:
+        self._jobs.put(None)
+        self._worker.join(2.0)
+        for q in self._queryables:
+            q.undeclare()
+        self._notices.undeclare()
+        self.client.close()
+
+    def _handler(self, command: str):
+        def handle(query) -> None:
+            try:
+                request = bus.decode_json(
+                    query.payload.to_bytes() if query.payload is not None else None, f"{command} request"
+                )
+                reply = self._status() if command == "status" else self._submit(command, request)
+            except ValueError as exc:
+                reply = {"ok": False, "error": f"{command}: {exc}"}
+            query.reply(query.key_expr, bus.encode_json(reply))
+
+        return handle
+
+    def _submit(self, kind: str, request: dict) -> dict:
+        n = next(self._counter)
+        name = str(request.get("name") or f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
+        if "/" in name or name.startswith("."):
+            raise ValueError(f"invalid dataset name {name!r}")
+        job = Job(f"{kind}-{n}", kind, name, design=request.get("design"))
+        with self._lock:
+            self._all[job.id] = job
+        self._jobs.put(job)
+        return {"ok": True, **job.to_dict()}
+
+    def _status(self) -> dict:
+        with self._lock:
+            return {
+                "ok": True,
+                "stage": self.stage_id,
+                "data_dir": str(self.data_dir),
+                "jobs": [j.to_dict() for j in self._all.values()],
+            }
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            job.state = "running"
+            try:
+                if job.kind == "frd":
+                    result = measure_frd(self.client, default_frd_experiments(), self.timeout_s)
+                    path = write_dataset(
+                        self.data_dir, job.name, result.estimate.frd, result.sidecar(self.stage_id)
+                    )
+                    job.summary = {"stage_s": result.stage_s, "wall_s": result.wall_s}
+                else:
+                    result = measure_spectra(self.client, job.design, self.timeout_s)
+                    path = write_dataset(
+                        self.data_dir, job.name, result.spectra, result.sidecar(self.stage_id)
+                    )
+                    job.summary = {"stage_s": result.stage_s, "wall_s": result.wall_s}
+                job.path, job.state = str(path), "done"
+                self._notices.put(
+                    bus.encode_json({"job": job.id, "kind": job.kind, "name": job.name, "path": job.path})
+                )
+            except Exception as exc:  # a failed measurement must not stop the service
+                log.exception("job %s failed", job.id)
+                job.state, job.error = "failed", str(exc)
+
+
+def serve(
+    stage_id: str,
+    data_dir: Path,
+    *,
+    mode: str = "peer",
+    listen: tuple[str, ...] = (),
+    connect: tuple[str, ...] = (),
+    stop: threading.Event | None = None,
+) -> None:
+    """Run the measurement service for ``stage_id`` until ``stop`` is set."""
+    import zenoh
+
+    stop = stop or threading.Event()
+    with zenoh.open(bus.zenoh_config(mode, listen, connect)) as session:
+        service = MeasureService(session, stage_id, data_dir)
+        log.info("measurement service for stage %s, data in %s", stage_id, data_dir)
+        try:
+            stop.wait()
+        finally:
+            service.close()
