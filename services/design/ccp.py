@@ -409,16 +409,15 @@ def build_problem(
     objective: str,
     axes: Sequence[DesignedAxis],
     G_obj: np.ndarray,
-    D: np.ndarray,
+    D_pinv: np.ndarray,
     w: np.ndarray,
     phi_obj: Sequence[np.ndarray],
     loops: Sequence[LoopConstraints],
 ) -> DesignProblem:
     """Precompute ``X0 = D^+ (I + G) W`` and ``A1 = D^+ G W`` on the objective grid.
 
-    ``G_obj`` (n_o, n_y, n_y), ``D`` (n_o, n_y, n_e), ``w`` (n_y,) the diagonal of W.
+    ``G_obj`` (n_o, n_y, n_y), ``D_pinv`` = ``D^+`` (n_o, n_e, n_y), ``w`` (n_y,) the diagonal of W.
     """
-    D_pinv = np.linalg.pinv(D)  # (n_o, n_e, n_y)
     A1 = (D_pinv @ G_obj) * w[None, None, :]
     X0 = D_pinv * w[None, None, :] + A1
     return DesignProblem(objective, tuple(axes), X0, A1, tuple(phi_obj), tuple(loops))

@@ -31,7 +31,7 @@ from services.design.metrics import Evaluation, comparison_table, disturbance, e
 from services.design.resonances import inverse_disturbance_spectrum, select_resonances
 from services.design.stability import StabilityCertificate, certify
 from services.filters import FilterBank, Resonance, resonant_basis
-from services.frd import FRD
+from services.frd import FRD, interpolate_response
 from services.spectra import Spectra, pair
 
 RESULT_FORMAT = "stagehil.design/1"
@@ -85,7 +85,7 @@ def _check_frds(frds: Sequence[FRD]) -> None:
 
 
 def _resonances(
-    config: DesignConfig, freq: np.ndarray, D: np.ndarray, axes: tuple[str, ...], frd: FRD
+    config: DesignConfig, freq: np.ndarray, D_pinv: np.ndarray, axes: tuple[str, ...], frd: FRD
 ) -> dict[str, tuple[float, ...]]:
     inverse = None
     chosen: dict[str, tuple[float, ...]] = {}
@@ -94,7 +94,7 @@ def _resonances(
             raise DataError(f"config axis {name!r} is not in the FRD (axes {axes})")
         if ax.auto:
             if inverse is None:
-                inverse = inverse_disturbance_spectrum(D)
+                inverse = inverse_disturbance_spectrum(D_pinv)
             chosen[name] = select_resonances(
                 freq, inverse[:, axes.index(name)], ax.n_resonances, ax.min_separation_hz
             )
@@ -137,15 +137,16 @@ def certification_grid(
     ``2 zeta f_r``: 0.1 Hz at 5 Hz for ``zeta = 0.01``) or than the filter's skirts. The grid gets
     ``points_per_decade`` log-spaced points over the FRD band and, where the FRD has fewer than
     ``points_per_bandwidth`` lines per bandwidth, points across ``+- widths`` bandwidths of each
-    peak. ``F`` is known exactly there; ``G``, smooth, is interpolated (``FRD.at``). Returns the
+    peak (both only where the FRD itself is sparser). ``F`` is known exactly there; ``G``, smooth,
+    is interpolated (``FRD.at``). Returns the
     sorted grid (Hz) inside the FRD band.
     """
     f = frd.freq_hz
     lo = max(f[0], 1e-6)
-    extra = [
-        f,
-        np.logspace(np.log10(lo), np.log10(f[-1]), max(2, int(points_per_decade * np.log10(f[-1] / lo)))),
-    ]
+    log = np.logspace(np.log10(lo), np.log10(f[-1]), max(2, int(points_per_decade * np.log10(f[-1] / lo))))
+    j = np.clip(np.searchsorted(f, log), 1, f.size - 1)
+    sparse = (f[j] - f[j - 1]) > log * (10.0 ** (1.0 / points_per_decade) - 1.0)  # FRD coarser than log
+    extra = [f, log[sparse]]
     for r in resonances:
         bandwidth = 2.0 * r.zeta * r.f_hz
         i = int(np.clip(np.searchsorted(f, r.f_hz), 1, f.size - 1))
@@ -241,9 +242,9 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
     G_all = pair(nominal, spectra)  # validates names, n_e >= n_y and the band
     band = spectra.band(config.band_hz)
     G_obj = nominal.at(band.freq_hz)
-    D_obj = disturbance(G_obj, band.spectra)
+    D_pinv = np.linalg.pinv(disturbance(G_obj, band.spectra))  # D^+ (n_o, n_e, n_y)
     w = scaling(spectra.spectra, config.scaling)
-    resonances = _resonances(config, band.freq_hz, D_obj, axes, nominal)
+    resonances = _resonances(config, band.freq_hz, D_pinv, axes, nominal)
     init = initial_bank(nominal, resonances, config)
     designed = tuple(
         DesignedAxis(name, axes.index(name), freqs, tuple(r.zeta for r in init.filters[name]))
@@ -254,10 +255,10 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
     for m, frd in enumerate(frds):
         for i, a in enumerate(designed):
             grid = certification_grid(frd, init.filters[a.name])  # densified across this axis' peaks
-            g = frd.at(grid)[:, a.index, a.index]
+            g = interpolate_response(frd.freq_hz, frd.response[:, a.index, a.index], grid, frd.source)
             ws, wu = sensitivity_weights(g, config.v_s, config.v_u)
             loops.append(LoopConstraints(m, i, grid, g, resonant_basis(grid, a.f_hz, a.zeta), ws, wu))
-    problem = build_problem(config.objective, designed, G_obj, D_obj, w, phi_obj, loops)
+    problem = build_problem(config.objective, designed, G_obj, D_pinv, w, phi_obj, loops)
     return PreparedDesign(
         problem, init, designed, spectra.freq_hz, G_all, disturbance(G_all, spectra.spectra), w
     )

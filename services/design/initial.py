@@ -72,9 +72,15 @@ def _interp_complex(f0: float, freq: np.ndarray, y: np.ndarray) -> complex:
     return complex(np.interp(f0, freq, y.real), np.interp(f0, freq, y.imag))
 
 
-def initial_filters(freq_hz: Any, G: np.ndarray, axes: Sequence[str],
-                    resonances_hz: Mapping[str, Sequence[float]], zeta: float, K: float,
-                    G_at: Callable[[float], np.ndarray] | None = None) -> FilterBank:
+def initial_filters(
+    freq_hz: Any,
+    G: np.ndarray,
+    axes: Sequence[str],
+    resonances_hz: Mapping[str, Sequence[float]],
+    zeta: float,
+    K: float,
+    G_at: Callable[[float], np.ndarray] | None = None,
+) -> FilterBank:
     """Initial :class:`FilterBank` by stable resonant modes.
 
     ``freq_hz`` (n_f,) strictly increasing [Hz]; ``G`` (n_f, n, n) open-loop FRD on it, rows/columns in
@@ -125,8 +131,10 @@ def initial_filters(freq_hz: Any, G: np.ndarray, axes: Sequence[str],
                 raise ValueError(f"{where}: f_r must be finite and > 0")
             if G_at is None:
                 if not (f[0] <= fr <= f[-1]):
-                    raise ValueError(f"{where}: outside the FRD band [{f[0]}, {f[-1]}] Hz; "
-                                     "cannot interpolate G (pass G_at to evaluate a model instead)")
+                    raise ValueError(
+                        f"{where}: outside the FRD band [{f[0]}, {f[-1]}] Hz; "
+                        "cannot interpolate G (pass G_at to evaluate a model instead)"
+                    )
                 g = _interp_complex(fr, f, Gm[:, k, k])
             else:
                 gm = np.asarray(G_at(fr))

@@ -11,9 +11,10 @@ import numpy as np
 import scipy.signal
 
 
-def inverse_disturbance_spectrum(D: np.ndarray) -> np.ndarray:
-    """``||D^+(f)[:, k]||_2`` for every frequency and output, (n_f, n_y); ``D`` is (n_f, n_y, n_e)."""
-    return np.linalg.norm(np.linalg.pinv(D), axis=1)
+def inverse_disturbance_spectrum(D_pinv: np.ndarray) -> np.ndarray:
+    """``||D^+(f)[:, k]||_2`` for every frequency and output, (n_f, n_y); ``D_pinv`` is ``D^+``
+    (n_f, n_e, n_y), the Moore-Penrose inverse of the disturbance spectra."""
+    return np.linalg.norm(D_pinv, axis=1)
 
 
 def select_resonances(
