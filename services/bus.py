@@ -5,6 +5,7 @@ Key expressions (``<id>`` is a stage id, e.g. ``s1``):
 - ``stagehil/stage/<id>``                liveliness token while the stage service runs
 - ``stagehil/stage/<id>/signals``        signal batches (see below)
 - ``stagehil/stage/<id>/cmd/<name>``     queryables: ``scan``, ``excite``, ``filter``, ``status``
+- ``stagehil/measure/<id>``              liveliness token while its measurement service runs
 - ``stagehil/measure/<id>/datasets``     notices of datasets written by the measurement service
 - ``stagehil/measure/<id>/cmd/<name>``   queryables of the measurement service
 
@@ -58,10 +59,11 @@ def stage_cmd_key(stage_id: str, command: str) -> str:
     return f"{stage_key(stage_id)}/cmd/{command}"
 
 
-def measure_key(stage_id: str, leaf: str) -> str:
-    """``stagehil/measure/<id>/<leaf>`` (``datasets`` or ``cmd/<name>``)."""
+def measure_key(stage_id: str, leaf: str = "") -> str:
+    """``stagehil/measure/<id>/<leaf>`` (``datasets`` or ``cmd/<name>``); without ``leaf`` the
+    liveliness token of the measurement service of stage ``<id>``."""
     _check_id(stage_id)
-    return f"stagehil/measure/{stage_id}/{leaf}"
+    return f"stagehil/measure/{stage_id}" + (f"/{leaf}" if leaf else "")
 
 
 def _check_id(stage_id: str) -> None:

@@ -40,17 +40,22 @@ def _cmd_filters_export(args: argparse.Namespace) -> int:
     )
 
 
-def _cmd_stage_run(args: argparse.Namespace) -> int:
+def _stop_on_signals():
+    """Logging to stderr and a ``threading.Event`` set by SIGINT/SIGTERM, for the long-running services."""
     import logging
     import signal
     import threading
-
-    from services.stage.service import serve
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _cmd_stage_run(args: argparse.Namespace) -> int:
+    from services.stage.service import serve
+
     serve(
         args.id,
         rate_hz=args.rate,
@@ -62,7 +67,7 @@ def _cmd_stage_run(args: argparse.Namespace) -> int:
         noise=not args.no_noise,
         disturbances=not args.no_disturbances,
         batch_s=args.batch_ms / 1000.0,
-        stop=stop,
+        stop=_stop_on_signals(),
     )
     return 0
 
@@ -102,23 +107,15 @@ def _cmd_measure(args: argparse.Namespace) -> int:
 
 
 def _cmd_measure_serve(args: argparse.Namespace) -> int:
-    import logging
-    import signal
-    import threading
-
     from services.measure.service import serve
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     serve(
         args.stage,
         args.data,
         mode=args.mode,
         listen=tuple(args.listen),
         connect=tuple(args.connect),
-        stop=stop,
+        stop=_stop_on_signals(),
     )
     return 0
 

@@ -68,8 +68,12 @@ class DiscreteFilterBank:
 
     def __post_init__(self) -> None:
         fs = self.sample_rate_hz
-        if (isinstance(fs, bool) or not isinstance(fs, (int, float, np.integer, np.floating))
-                or not math.isfinite(fs) or fs <= 0):
+        if (
+            isinstance(fs, bool)
+            or not isinstance(fs, (int, float, np.integer, np.floating))
+            or not math.isfinite(fs)
+            or fs <= 0
+        ):
             raise ValueError(f"sample_rate_hz must be a finite number > 0, got {fs!r}")
         object.__setattr__(self, "sample_rate_hz", float(fs))
         if not isinstance(self.sections, Mapping):
@@ -83,9 +87,11 @@ class DiscreteFilterBank:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, DiscreteFilterBank):
             return NotImplemented
-        return (self.sample_rate_hz == other.sample_rate_hz
-                and list(self.sections) == list(other.sections)
-                and all(np.array_equal(self.sections[a], other.sections[a]) for a in self.sections))
+        return (
+            self.sample_rate_hz == other.sample_rate_hz
+            and list(self.sections) == list(other.sections)
+            and all(np.array_equal(self.sections[a], other.sections[a]) for a in self.sections)
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -127,31 +133,39 @@ class DiscreteFilterBank:
         if not isinstance(data, Mapping):
             raise ValueError(f"discrete filter bank JSON must be an object, got {type(data).__name__}")
         if data.get("format") != FORMAT:
-            raise ValueError(f"discrete filter bank JSON: 'format' must be {FORMAT!r}, "
-                             f"got {data.get('format')!r}")
+            raise ValueError(
+                f"discrete filter bank JSON: 'format' must be {FORMAT!r}, got {data.get('format')!r}"
+            )
         unknown = set(data) - {"format", "sample_rate_hz", "form", "axes"}
         if unknown:
             raise ValueError(f"discrete filter bank JSON: unknown top-level key(s) {sorted(unknown)}")
         if data.get("form", "parallel") != "parallel":
-            raise ValueError(f"discrete filter bank JSON: 'form' must be 'parallel', "
-                             f"got {data.get('form')!r}")
+            raise ValueError(
+                f"discrete filter bank JSON: 'form' must be 'parallel', got {data.get('form')!r}"
+            )
         fs = data.get("sample_rate_hz")
         if isinstance(fs, bool) or not isinstance(fs, (int, float)):
             raise ValueError(f"discrete filter bank JSON: 'sample_rate_hz' must be a number, got {fs!r}")
         axes = data.get("axes")
         if not isinstance(axes, Mapping):
-            raise ValueError("discrete filter bank JSON: 'axes' must be an object "
-                             "mapping axis -> list of rows")
+            raise ValueError(
+                "discrete filter bank JSON: 'axes' must be an object mapping axis -> list of rows"
+            )
         sections = {}
         for axis, rows in axes.items():
             _check_axis_name(axis, "discrete filter bank JSON 'axes'")
             if not isinstance(rows, list):
                 raise ValueError(f"discrete filter bank JSON: axes[{axis!r}] must be a list of 6-number rows")
             for i, row in enumerate(rows):
-                if (not isinstance(row, list) or len(row) != 6
-                        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in row)):
-                    raise ValueError(f"discrete filter bank JSON: axes[{axis!r}][{i}] must be a list "
-                                     "of 6 numbers [b0, b1, b2, 1, a1, a2]")
+                if (
+                    not isinstance(row, list)
+                    or len(row) != 6
+                    or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in row)
+                ):
+                    raise ValueError(
+                        f"discrete filter bank JSON: axes[{axis!r}][{i}] must be a list "
+                        "of 6 numbers [b0, b1, b2, 1, a1, a2]"
+                    )
             sections[axis] = np.array(rows, dtype=float).reshape(len(rows), 6)
         return cls(float(fs), sections)
 
@@ -163,7 +177,8 @@ class DiscreteFilterBank:
         up = name.upper()
         axes = self.axes
         rows: list[tuple[str, int, np.ndarray]] = [
-            (a, i, row) for a in axes for i, row in enumerate(self.sections[a])]
+            (a, i, row) for a in axes for i, row in enumerate(self.sections[a])
+        ]
         offsets = [0]
         for a in axes:
             offsets.append(offsets[-1] + len(self.sections[a]))
@@ -240,8 +255,9 @@ class DiscreteFilterBank:
         return "\n".join(L) + "\n"
 
 
-def tustin_prewarped_section(rho1: float, rho2: float, f_hz: float, zeta: float,
-                             sample_rate_hz: float) -> np.ndarray:
+def tustin_prewarped_section(
+    rho1: float, rho2: float, f_hz: float, zeta: float, sample_rate_hz: float
+) -> np.ndarray:
     """SOS row ``[b0, b1, b2, 1, a1, a2]`` of ``(rho2 s^2 + rho1 s)/(s^2 + 2 zeta w s + w^2)``, Tustin
     pre-warped at ``w = 2 pi f_hz``; requires ``0 < f_hz < sample_rate_hz / 2``."""
     w = 2.0 * math.pi * f_hz
@@ -258,9 +274,12 @@ def discretize(bank: FilterBank, sample_rate_hz: float) -> DiscreteFilterBank:
 
     Raises ValueError naming the axis and resonance if a centre frequency is at or above Nyquist.
     """
-    ok = (isinstance(sample_rate_hz, (int, float, np.integer, np.floating))
-          and not isinstance(sample_rate_hz, bool)
-          and math.isfinite(sample_rate_hz) and sample_rate_hz > 0)
+    ok = (
+        isinstance(sample_rate_hz, (int, float, np.integer, np.floating))
+        and not isinstance(sample_rate_hz, bool)
+        and math.isfinite(sample_rate_hz)
+        and sample_rate_hz > 0
+    )
     if not ok:
         raise ValueError(f"sample_rate_hz must be a finite number > 0, got {sample_rate_hz!r}")
     fs = float(sample_rate_hz)
@@ -269,15 +288,18 @@ def discretize(bank: FilterBank, sample_rate_hz: float) -> DiscreteFilterBank:
         rows = []
         for i, r in enumerate(res):
             if r.f_hz >= fs / 2.0:
-                raise ValueError(f"axis {axis!r} resonance {i}: f_hz={r.f_hz} Hz is at or above the Nyquist "
-                                 f"frequency {fs / 2.0} Hz of sample_rate_hz={fs}")
+                raise ValueError(
+                    f"axis {axis!r} resonance {i}: f_hz={r.f_hz} Hz is at or above the Nyquist "
+                    f"frequency {fs / 2.0} Hz of sample_rate_hz={fs}"
+                )
             rows.append(tustin_prewarped_section(r.rho1, r.rho2, r.f_hz, r.zeta, fs))
         sections[axis] = np.array(rows, dtype=float).reshape(len(rows), 6)
     return DiscreteFilterBank(fs, sections)
 
 
-def max_relative_deviation(bank: FilterBank, dbank: DiscreteFilterBank, band_hz: tuple[float, float],
-                           n: int = 2000) -> dict[str, float]:
+def max_relative_deviation(
+    bank: FilterBank, dbank: DiscreteFilterBank, band_hz: tuple[float, float], n: int = 2000
+) -> dict[str, float]:
     """Per axis ``max |Fd - Fc| / |Fc|`` over ``n`` linearly spaced frequencies of ``band_hz`` [Hz]
     (plus the resonance frequencies inside the band). Axes of either bank are reported, in order."""
     try:
@@ -314,8 +336,9 @@ class FilterRunner:
             raise ValueError(f"FilterRunner: duplicate axis names in {axes}")
         missing = [a for a in dbank.axes if len(dbank.sections[a]) and a not in axes]
         if missing:
-            raise ValueError(f"FilterRunner: filtered axes {missing} are not among the signal "
-                             f"channels {axes}")
+            raise ValueError(
+                f"FilterRunner: filtered axes {missing} are not among the signal channels {axes}"
+            )
         self.dbank = dbank
         self.axes = axes
         ch, rows = [], []
@@ -332,17 +355,17 @@ class FilterRunner:
         b0, b1, b2, a1, a2 = (self._sos[:, k] for k in (0, 1, 2, 4, 5))
         m = np.zeros((2 * ns + na, 2 * ns + na))
         i1, i2, ix = np.arange(ns), ns + np.arange(ns), 2 * ns + self._ch
-        m[i1, i1] = -a1                      # z1' = b1 x - a1 (b0 x + z1) + z2
+        m[i1, i1] = -a1  # z1' = b1 x - a1 (b0 x + z1) + z2
         m[i1, i2] = 1.0
         m[i1, ix] = b1 - a1 * b0
-        m[i2, i1] = -a2                      # z2' = b2 x - a2 (b0 x + z1)
+        m[i2, i1] = -a2  # z2' = b2 x - a2 (b0 x + z1)
         m[i2, ix] = b2 - a2 * b0
-        out_rows = 2 * ns + self._ch         # y = x + sum_sections (b0 x + z1)
+        out_rows = 2 * ns + self._ch  # y = x + sum_sections (b0 x + z1)
         m[2 * ns + np.arange(na), 2 * ns + np.arange(na)] = 1.0
         np.add.at(m, (out_rows, i1), 1.0)
         np.add.at(m, (out_rows, ix), b0)
         self._m = m
-        self._v = np.zeros(2 * ns + na)      # [z1 (ns); z2 (ns); x (na)]
+        self._v = np.zeros(2 * ns + na)  # [z1 (ns); z2 (ns); x (na)]
 
     def reset(self) -> None:
         """Zero every section state."""
@@ -353,17 +376,18 @@ class FilterRunner:
         v = self._v
         if len(x) != self._na:
             raise ValueError(f"step: expected {self._na} channels {self.axes}, got {len(x)}")
-        v[self._nx:] = x
+        v[self._nx :] = x
         r = self._m @ v
         v[: self._nx] = r[: self._nx]
-        return r[self._nx:]
+        return r[self._nx :]
 
     def process(self, x: np.ndarray) -> np.ndarray:
         """A batch ``x`` ``(n_samples, n_axes)`` -> filtered, same shape; continues the state."""
         x = np.asarray(x, dtype=float)
         if x.ndim != 2 or x.shape[1] != self._na:
-            raise ValueError(f"process: x must have shape (n_samples, {self._na}) for channels {self.axes}, "
-                             f"got {x.shape}")
+            raise ValueError(
+                f"process: x must have shape (n_samples, {self._na}) for channels {self.axes}, got {x.shape}"
+            )
         y = x.copy()
         if x.shape[0] == 0:
             return y
@@ -375,4 +399,3 @@ class FilterRunner:
             y[:, self._ch[k]] += yk
             self._v[k], self._v[ns + k] = zf
         return y
-

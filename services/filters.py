@@ -189,8 +189,9 @@ def _coerce_resonance(item: Any, where: str) -> Resonance:
     elif isinstance(item, (tuple, list)) and 2 <= len(item) <= 4:
         values = dict(zip(_RES_KEYS, item, strict=False))
     else:
-        raise ValueError(f"{where}: expected a Resonance, a mapping or a (f_hz, zeta, rho1, rho2) tuple, "
-                         f"got {item!r}")
+        raise ValueError(
+            f"{where}: expected a Resonance, a mapping or a (f_hz, zeta, rho1, rho2) tuple, got {item!r}"
+        )
     for key, v in values.items():
         if not _is_number(v):
             raise ValueError(f"{where}: {key!r} must be a number, got {v!r}")
@@ -225,8 +226,9 @@ class FilterBank:
             seen.add(axis)
             if isinstance(res, (str, bytes, Mapping)) or not isinstance(res, Iterable):
                 raise ValueError(f"FilterBank.filters[{axis!r}]: expected a sequence of resonances")
-            items.append((axis, tuple(_coerce_resonance(r, f"axis {axis!r} resonance {i}")
-                                      for i, r in enumerate(res))))
+            items.append(
+                (axis, tuple(_coerce_resonance(r, f"axis {axis!r} resonance {i}") for i, r in enumerate(res)))
+            )
         object.__setattr__(self, "filters", FrozenMap(items))
 
     @property
@@ -274,8 +276,9 @@ class FilterBank:
             raise ValueError(f"with_rho({axis!r}): rho must have shape ({2 * len(res)},), got {r.shape}")
         if not np.all(np.isfinite(r)):
             raise ValueError(f"with_rho({axis!r}): rho contains non-finite values")
-        new = tuple(Resonance(x.f_hz, x.zeta, float(r[2 * i]), float(r[2 * i + 1]))
-                    for i, x in enumerate(res))
+        new = tuple(
+            Resonance(x.f_hz, x.zeta, float(r[2 * i]), float(r[2 * i + 1])) for i, x in enumerate(res)
+        )
         return FilterBank(tuple((a, new if a == axis else v) for a, v in self.filters.items()))
 
     def _resonances(self, axis: str) -> tuple[Resonance, ...]:

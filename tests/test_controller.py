@@ -63,8 +63,11 @@ def test_mimo_baseline_loop_stable_by_closed_loop_eigenvalues(controller):
     A = np.block([[Ad - Bp @ Dc @ Cp, Bp @ Cc], [-Bc @ Cp, Ac]])
     rho = np.max(np.abs(np.linalg.eigvals(A)))
     assert rho < 0.9995
-    assert np.allclose(np.sort(np.abs(np.linalg.eigvals(closed_loop_matrix(PARAMS, rate, controller)))),
-                       np.sort(np.abs(np.linalg.eigvals(A))), atol=1e-9)
+    assert np.allclose(
+        np.sort(np.abs(np.linalg.eigvals(closed_loop_matrix(PARAMS, rate, controller)))),
+        np.sort(np.abs(np.linalg.eigvals(A))),
+        atol=1e-9,
+    )
     # the check has teeth: 20x the gain destabilizes the loop
     A_hi = np.block([[Ad - 20 * Bp @ Dc @ Cp, 20 * Bp @ Cc], [-Bc @ Cp, Ac]])
     assert np.max(np.abs(np.linalg.eigvals(A_hi))) > 1.0
@@ -102,8 +105,12 @@ def test_discrete_controller_follows_continuous_prototype_and_gain_gives_unit_ri
         wc = 2 * math.pi * tuning.bandwidth_hz[k]
         # rigid-body plant 1/(M_kk s^2), ZOH-discretized by scipy: |P C| = 1 at the design crossover
         mkk = mass_matrix(PARAMS)[k, k]
-        rigid = (np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0 / mkk]]), np.array([[1.0, 0.0]]),
-                 np.zeros((1, 1)))
+        rigid = (
+            np.array([[0.0, 1.0], [0.0, 0.0]]),
+            np.array([[0.0], [1.0 / mkk]]),
+            np.array([[1.0, 0.0]]),
+            np.zeros((1, 1)),
+        )
         ad, bd, cd, dd, _ = scipy.signal.cont2discrete(rigid, h, method="zoh")
         p_c = _ss_response(ad, bd, cd, dd, [wc / (2 * math.pi)], rate)[0, 0, 0]
         c_c = controller.response([wc / (2 * math.pi)])[0, k]

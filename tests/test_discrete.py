@@ -28,13 +28,18 @@ FS = 5000.0
 
 @pytest.fixture
 def bank() -> FilterBank:
-    return FilterBank({
-        "x": (Resonance(8.0, 0.01, 2.0, 0.03), Resonance(15.0, 0.01, -1.0, 0.02),
-              Resonance(120.0, 0.05, 9.0, -0.1)),
-        "z": (Resonance(11.5, 0.02, 0.5, 0.01),),
-        "theta_y": (Resonance(1900.0, 0.1, 300.0, 0.2),),  # close to Nyquist: strong warping
-        "theta_x": (),
-    })
+    return FilterBank(
+        {
+            "x": (
+                Resonance(8.0, 0.01, 2.0, 0.03),
+                Resonance(15.0, 0.01, -1.0, 0.02),
+                Resonance(120.0, 0.05, 9.0, -0.1),
+            ),
+            "z": (Resonance(11.5, 0.02, 0.5, 0.01),),
+            "theta_y": (Resonance(1900.0, 0.1, 300.0, 0.2),),  # close to Nyquist: strong warping
+            "theta_x": (),
+        }
+    )
 
 
 def _scipy_section(r: Resonance, fs: float) -> tuple[np.ndarray, np.ndarray]:
@@ -141,17 +146,20 @@ def test_json_round_trip(bank):
         d.sections["x"] = np.zeros((0, 6))  # type: ignore[index]
 
 
-@pytest.mark.parametrize("mutate, match", [
-    (lambda d: d.update(format="x"), "'format' must be"),
-    (lambda d: d.update(form="cascade"), "'form' must be 'parallel'"),
-    (lambda d: d.update(sample_rate_hz="5k"), "'sample_rate_hz' must be a number"),
-    (lambda d: d.update(sample_rate_hz=0), "sample_rate_hz must be a finite number > 0"),
-    (lambda d: d["axes"].update(u=[]), "unknown axis 'u'"),
-    (lambda d: d["axes"]["x"].__setitem__(1, [1, 2, 3]), r"axes\['x'\]\[1\] must be a list of 6 numbers"),
-    (lambda d: d["axes"]["x"][2].__setitem__(3, 2.0), r"axis 'x' section 2: a0 \(column 3\) must be 1"),
-    (lambda d: d["axes"]["z"][0].__setitem__(5, 1.0), "axis 'z' section 0: unstable denominator"),
-    (lambda d: d["axes"]["z"][0].__setitem__(0, float("nan")), "axis 'z': sections contain non-finite"),
-])
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda d: d.update(format="x"), "'format' must be"),
+        (lambda d: d.update(form="cascade"), "'form' must be 'parallel'"),
+        (lambda d: d.update(sample_rate_hz="5k"), "'sample_rate_hz' must be a number"),
+        (lambda d: d.update(sample_rate_hz=0), "sample_rate_hz must be a finite number > 0"),
+        (lambda d: d["axes"].update(u=[]), "unknown axis 'u'"),
+        (lambda d: d["axes"]["x"].__setitem__(1, [1, 2, 3]), r"axes\['x'\]\[1\] must be a list of 6 numbers"),
+        (lambda d: d["axes"]["x"][2].__setitem__(3, 2.0), r"axis 'x' section 2: a0 \(column 3\) must be 1"),
+        (lambda d: d["axes"]["z"][0].__setitem__(5, 1.0), "axis 'z' section 0: unstable denominator"),
+        (lambda d: d["axes"]["z"][0].__setitem__(0, float("nan")), "axis 'z': sections contain non-finite"),
+    ],
+)
 def test_from_json_rejects_bad_input(bank, mutate, match):
     data = json.loads(json.dumps(discretize(bank, FS).to_json()))
     mutate(data)
@@ -193,8 +201,13 @@ def test_runner_step_and_interleaving_equal_lfilter(bank):
     got = np.array([runner.step(v) for v in x])
     np.testing.assert_allclose(got, want, rtol=0, atol=tol)
     runner.reset()
-    mixed = np.concatenate([runner.process(x[:400]), np.array([runner.step(v) for v in x[400:700]]),
-                            runner.process(x[700:]).reshape(-1, 6)])
+    mixed = np.concatenate(
+        [
+            runner.process(x[:400]),
+            np.array([runner.step(v) for v in x[400:700]]),
+            runner.process(x[700:]).reshape(-1, 6),
+        ]
+    )
     np.testing.assert_allclose(mixed, want, rtol=0, atol=tol)
     out = runner.step(x[0])
     assert out.shape == (6,) and out is not runner.step(x[0])
@@ -252,19 +265,21 @@ def test_c_header_compiles_and_matches_runner(bank, tmp_path):
         "int main(void) {\n"
         "  rf_state st[RF_N_SECTIONS] = {{0.0, 0.0}};\n"
         "  double v;\n"
-        "  FILE *f = fopen(\"x.txt\", \"r\");\n"
+        '  FILE *f = fopen("x.txt", "r");\n'
         f"  for (int n = 0; n < {n}; ++n) {{\n"
         "    for (int k = 0; k < RF_N_AXES; ++k) {\n"
-        "      if (fscanf(f, \"%lf\", &v) != 1) return 2;\n"
-        "      printf(\"%.17g \", rf_axis_step(k, st, v));\n"
+        '      if (fscanf(f, "%lf", &v) != 1) return 2;\n'
+        '      printf("%.17g ", rf_axis_step(k, st, v));\n'
         "    }\n"
-        "    printf(\"\\n\");\n"
+        '    printf("\\n");\n'
         "  }\n"
-        "  fclose(f);\n  return 0;\n}\n")
+        "  fclose(f);\n  return 0;\n}\n"
+    )
     cc = shutil.which("cc") or shutil.which("gcc")
     flags = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-Werror", "-O2"]
-    subprocess.run([cc, *flags, "main.c", "-o", "main"], cwd=tmp_path, check=True, capture_output=True,
-                   timeout=60)
+    subprocess.run(
+        [cc, *flags, "main.c", "-o", "main"], cwd=tmp_path, check=True, capture_output=True, timeout=60
+    )
     out = subprocess.run(["./main"], cwd=tmp_path, check=True, capture_output=True, text=True, timeout=60)
     got = np.array([[float(t) for t in line.split()] for line in out.stdout.strip().splitlines()])
     want = FilterRunner(d, axes).process(x)

@@ -26,11 +26,13 @@ def _direct(f_hz: float, resonances) -> complex:
 
 @pytest.fixture
 def bank() -> FilterBank:
-    return FilterBank({
-        "z": (Resonance(12.0, 0.01, 3.0, 0.05), Resonance(47.5, 0.02, -1.5, 0.2)),
-        "x": (Resonance(8.0, 0.05, 0.7, -0.01),),
-        "theta_y": (),
-    })
+    return FilterBank(
+        {
+            "z": (Resonance(12.0, 0.01, 3.0, 0.05), Resonance(47.5, 0.02, -1.5, 0.2)),
+            "x": (Resonance(8.0, 0.05, 0.7, -0.01),),
+            "theta_y": (),
+        }
+    )
 
 
 def test_axis_response_matches_direct_formula(bank):
@@ -123,31 +125,35 @@ def test_json_round_trip(bank):
     assert back == bank and back.axes == bank.axes
     # full-precision floats survive the text round trip exactly
     rng = np.random.default_rng(3)
-    b2 = FilterBank({"theta_x": [Resonance(*rng.uniform(0.001, 900, 2), *rng.normal(size=2))
-                                 for _ in range(5)]})
+    b2 = FilterBank(
+        {"theta_x": [Resonance(*rng.uniform(0.001, 900, 2), *rng.normal(size=2)) for _ in range(5)]}
+    )
     assert FilterBank.from_json(json.loads(json.dumps(b2.to_json()))) == b2
     # rho1/rho2 optional, default 0
     b3 = FilterBank.from_json({"format": FORMAT, "axes": {"y": [{"f_hz": 5, "zeta": 0.1}]}})
     assert b3.filters["y"] == (Resonance(5.0, 0.1, 0.0, 0.0),)
 
 
-@pytest.mark.parametrize("mutate, match", [
-    (lambda d: d.update(format="other/1"), "'format' must be"),
-    (lambda d: d.update(extra=1), "unknown top-level key"),
-    (lambda d: d.update(axes=[1]), "'axes' must be an object"),
-    (lambda d: d["axes"].update(q=[]), "unknown axis 'q'"),
-    (lambda d: d["axes"].update(x={}), r"axes\['x'\] must be a list"),
-    (lambda d: d["axes"]["z"].__setitem__(1, 3.0), r"axes\['z'\]\[1\]: must be an object"),
-    (lambda d: d["axes"]["z"][1].update(f_hz=0.0), r"axes\['z'\]\[1\]: 'f_hz' must be > 0"),
-    (lambda d: d["axes"]["z"][1].update(f_hz=-3.0), r"axes\['z'\]\[1\]: 'f_hz' must be > 0"),
-    (lambda d: d["axes"]["z"][0].update(zeta=0.0), r"axes\['z'\]\[0\]: 'zeta' must be > 0"),
-    (lambda d: d["axes"]["x"][0].update(rho2=float("nan")), r"axes\['x'\]\[0\]: 'rho2' must be finite"),
-    (lambda d: d["axes"]["x"][0].update(rho1=float("inf")), r"axes\['x'\]\[0\]: 'rho1' must be finite"),
-    (lambda d: d["axes"]["x"][0].update(rho1="1.0"), r"axes\['x'\]\[0\]: 'rho1' must be a number"),
-    (lambda d: d["axes"]["x"][0].update(zeta=True), r"axes\['x'\]\[0\]: 'zeta' must be a number"),
-    (lambda d: d["axes"]["x"][0].pop("zeta"), r"axes\['x'\]\[0\]: missing required key 'zeta'"),
-    (lambda d: d["axes"]["x"][0].update(rho_1=0.0), r"axes\['x'\]\[0\]: unknown key\(s\) \['rho_1'\]"),
-])
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda d: d.update(format="other/1"), "'format' must be"),
+        (lambda d: d.update(extra=1), "unknown top-level key"),
+        (lambda d: d.update(axes=[1]), "'axes' must be an object"),
+        (lambda d: d["axes"].update(q=[]), "unknown axis 'q'"),
+        (lambda d: d["axes"].update(x={}), r"axes\['x'\] must be a list"),
+        (lambda d: d["axes"]["z"].__setitem__(1, 3.0), r"axes\['z'\]\[1\]: must be an object"),
+        (lambda d: d["axes"]["z"][1].update(f_hz=0.0), r"axes\['z'\]\[1\]: 'f_hz' must be > 0"),
+        (lambda d: d["axes"]["z"][1].update(f_hz=-3.0), r"axes\['z'\]\[1\]: 'f_hz' must be > 0"),
+        (lambda d: d["axes"]["z"][0].update(zeta=0.0), r"axes\['z'\]\[0\]: 'zeta' must be > 0"),
+        (lambda d: d["axes"]["x"][0].update(rho2=float("nan")), r"axes\['x'\]\[0\]: 'rho2' must be finite"),
+        (lambda d: d["axes"]["x"][0].update(rho1=float("inf")), r"axes\['x'\]\[0\]: 'rho1' must be finite"),
+        (lambda d: d["axes"]["x"][0].update(rho1="1.0"), r"axes\['x'\]\[0\]: 'rho1' must be a number"),
+        (lambda d: d["axes"]["x"][0].update(zeta=True), r"axes\['x'\]\[0\]: 'zeta' must be a number"),
+        (lambda d: d["axes"]["x"][0].pop("zeta"), r"axes\['x'\]\[0\]: missing required key 'zeta'"),
+        (lambda d: d["axes"]["x"][0].update(rho_1=0.0), r"axes\['x'\]\[0\]: unknown key\(s\) \['rho_1'\]"),
+    ],
+)
 def test_from_json_rejects_bad_input(bank, mutate, match):
     data = json.loads(json.dumps(bank.to_json()))
     mutate(data)

@@ -44,8 +44,11 @@ def _printed_eqs_14_15(g: complex, f_r: float, zeta: float, K: float) -> tuple[f
     psi = w * t_inv.real / t_inv.imag
     mag = 2 * zeta * w / math.sqrt(psi**2 + w**2) * (K - 1) * abs(t_inv)
     ang = math.atan2(t_inv.imag, t_inv.real)
-    matches = [sgn for sgn in (1.0, -1.0)
-               if abs(math.remainder(ang - math.atan2(sgn * w, sgn * psi), 2 * math.pi)) < 1e-9]
+    matches = [
+        sgn
+        for sgn in (1.0, -1.0)
+        if abs(math.remainder(ang - math.atan2(sgn * w, sgn * psi), 2 * math.pi)) < 1e-9
+    ]
     assert len(matches) == 1
     kappa = matches[0] * mag
     return kappa * psi, kappa
@@ -78,14 +81,17 @@ def test_degenerate_real_loop_and_K_one():
     assert stable_resonant_mode(0.3 - 2j, 10.0, 0.02, 1.0) == (0.0, 0.0)
 
 
-@pytest.mark.parametrize("args, match", [
-    ((0.0, 10.0, 0.01, 2.0), "G_kk\\(j w_r\\) = 0"),
-    ((-1.0, 10.0, 0.01, 2.0), "G_kk\\(j w_r\\) = -1"),
-    ((complex(np.nan, 0), 10.0, 0.01, 2.0), "must be finite"),
-    ((1.0, -10.0, 0.01, 2.0), "f_hz must be finite and > 0"),
-    ((1.0, 10.0, 0.0, 2.0), "zeta must be finite and > 0"),
-    ((1.0, 10.0, 0.01, -2.0), "K must be finite and > 0"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((0.0, 10.0, 0.01, 2.0), "G_kk\\(j w_r\\) = 0"),
+        ((-1.0, 10.0, 0.01, 2.0), "G_kk\\(j w_r\\) = -1"),
+        ((complex(np.nan, 0), 10.0, 0.01, 2.0), "must be finite"),
+        ((1.0, -10.0, 0.01, 2.0), "f_hz must be finite and > 0"),
+        ((1.0, 10.0, 0.0, 2.0), "zeta must be finite and > 0"),
+        ((1.0, 10.0, 0.01, -2.0), "K must be finite and > 0"),
+    ],
+)
 def test_stable_resonant_mode_bad_input(args, match):
     with pytest.raises(ValueError, match=match):
         stable_resonant_mode(*args)

@@ -46,6 +46,7 @@ def rig(tmp_path_factory):
     session = client_session(p_stage, p_measure)
     try:
         wait_alive(session, bus.stage_key(STAGE))
+        wait_alive(session, bus.measure_key(STAGE))
         yield session, root
     finally:
         session.close()

@@ -54,8 +54,9 @@ def test_model_open_loop_matches_sine_injection(stage_fmu, tmp_path, rate):
     t = np.arange(n0 + n1) / rate
     Y = np.zeros((freqs.size, AXES_N, AXES_N), complex)
     U = np.zeros_like(Y)
-    with StageLoop(PARAMS, rate_hz=rate, fmu_path=stage_fmu, workdir=tmp_path, noise=False,
-                   disturbances=False) as loop:
+    with StageLoop(
+        PARAMS, rate_hz=rate, fmu_path=stage_fmu, workdir=tmp_path, noise=False, disturbances=False
+    ) as loop:
         for j in range(AXES_N):
             exc = np.zeros((t.size, AXES_N))
             amp = 1e-6 if j in (0, 1, 3) else 1e-5  # m / rad
@@ -82,16 +83,19 @@ def test_loop_matches_independent_closed_loop_simulation(stage_fmu, tmp_path):
     """Sample by sample, the runner == plant_discrete + controller + FilterRunner written out here."""
     rate = 5000.0
     h = 1.0 / rate
-    bank = FilterBank({"x": [_peak_filter(8.0, 2.0), _peak_filter(16.0, 1.0)],
-                       "theta_y": [_peak_filter(5.0, 1.0)]})
-    with StageLoop(PARAMS, rate_hz=rate, fmu_path=stage_fmu, workdir=tmp_path, noise=False,
-                   disturbances=False) as loop:
+    bank = FilterBank(
+        {"x": [_peak_filter(8.0, 2.0), _peak_filter(16.0, 1.0)], "theta_y": [_peak_filter(5.0, 1.0)]}
+    )
+    with StageLoop(
+        PARAMS, rate_hz=rate, fmu_path=stage_fmu, workdir=tmp_path, noise=False, disturbances=False
+    ) as loop:
         start = loop.position.copy()
         scan = scan_plan(PARAMS, rate, start)
         n = 2500  # the first step of the scan: a 1 m move with the feedforward working
         exc = 1e-7 * np.random.default_rng(2).standard_normal((n, AXES_N))
-        plan = Plan("move", rate, scan.reference[:n], scan.acceleration[:n], exc, scan.region[:n],
-                    scan.phase[:n])
+        plan = Plan(
+            "move", rate, scan.reference[:n], scan.acceleration[:n], exc, scan.region[:n], scan.phase[:n]
+        )
         loop.install_filter(bank)
         sig, stats = _collect(loop, plan, batch=333)
         ctrl = loop.controller
@@ -122,8 +126,12 @@ def test_loop_matches_independent_closed_loop_simulation(stage_fmu, tmp_path):
 def test_resonant_filter_changes_scan_errors(stage_fmu, tmp_path):
     rate = 5000.0
     # peak filters at the ripple (8 Hz at 0.5 m/s) and cable-carrier (4 Hz) lines
-    bank = FilterBank({"x": [_peak_filter(8.0, 3.0), _peak_filter(16.0, 2.0), _peak_filter(4.0, 2.0)],
-                       "theta_z": [_peak_filter(8.0, 3.0)]})
+    bank = FilterBank(
+        {
+            "x": [_peak_filter(8.0, 3.0), _peak_filter(16.0, 2.0), _peak_filter(4.0, 2.0)],
+            "theta_z": [_peak_filter(8.0, 3.0)],
+        }
+    )
     fss = filter_state_space(discretize(bank, rate))
     A = closed_loop_matrix(PARAMS, rate, design_controller(PARAMS, rate), fss)
     assert np.max(np.abs(np.linalg.eigvals(A))) < 1.0  # the filtered loop is stable
@@ -186,8 +194,9 @@ def test_starts_settled_against_the_static_disturbance(stage_fmu, tmp_path):
     the floor vibration; the measured pose starts at the reference (sensor scale and Abbe errors)."""
     rate = 5000.0
     start = np.array([-0.9, -0.3, 0.0, 0.0, 0.0, 0.0])
-    with StageLoop(PARAMS, rate_hz=rate, fmu_path=stage_fmu, workdir=tmp_path, noise=False,
-                   start=start) as loop:
+    with StageLoop(
+        PARAMS, rate_hz=rate, fmu_path=stage_fmu, workdir=tmp_path, noise=False, start=start
+    ) as loop:
         assert np.array_equal(loop.position, start)
         sig, _ = _collect(loop, hold_plan("rest", rate, start, np.zeros((5000, AXES_N))))
     first, steady = np.abs(sig["error"][:1000]).max(0), np.abs(sig["error"][2500:]).max(0)

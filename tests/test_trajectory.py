@@ -137,8 +137,15 @@ def test_hold_and_idle_plans():
 def test_plan_validation_names_the_problem():
     n = 4
     z = np.zeros((n, 6))
-    ok = dict(name="p", rate_hz=RATE, reference=z, acceleration=z, excitation=z,
-              region=np.zeros(n, int), phase=np.zeros(n, int))
+    ok = dict(
+        name="p",
+        rate_hz=RATE,
+        reference=z,
+        acceleration=z,
+        excitation=z,
+        region=np.zeros(n, int),
+        phase=np.zeros(n, int),
+    )
     Plan(**ok)
     bad = z.copy()
     bad[2, 3] = np.nan

@@ -77,10 +77,12 @@ class MeasureService:
         ]
         self._worker = threading.Thread(target=self._work, name=f"measure-{stage_id}", daemon=True)
         self._worker.start()
+        self._token = session.liveliness().declare_token(bus.measure_key(stage_id))
 
     def close(self) -> None:
         self._jobs.put(None)
         self._worker.join(2.0)
+        self._token.undeclare()
         for q in self._queryables:
             q.undeclare()
         self._notices.undeclare()

@@ -357,4 +357,3 @@ class StageLoop:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
