@@ -88,7 +88,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     with zenoh.open(bus.zenoh_config(args.mode, tuple(args.listen), tuple(args.connect))) as session:
         client = StageClient(session, args.stage)
         try:
-            client.wait_alive()
+            client.wait_alive(args.wait)
             if args.measure_command == "frd":
                 result = measure_frd(client, default_frd_experiments(), args.timeout)
                 obj, sidecar = result.estimate.frd, result.sidecar(args.stage)
@@ -213,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
             "--out", type=Path, required=True, help="dataset .npz (a .json sidecar is written beside it)"
         )
         p.add_argument("--timeout", type=float, default=900.0, help="seconds to wait for one experiment")
+        p.add_argument("--wait", type=float, default=15.0, help="seconds to wait for the stage to appear")
         _add_zenoh_arguments(p)
         p.set_defaults(func=_cmd_measure)
     m_serve = measure_sub.add_parser("serve", help="run the measurement service until SIGINT/SIGTERM")

@@ -4,6 +4,9 @@ loop (measure -> design -> install -> scan) lowering the measured normalized Fro
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -47,7 +50,7 @@ def rig(tmp_path_factory):
     try:
         wait_alive(session, bus.stage_key(STAGE))
         wait_alive(session, bus.measure_key(STAGE))
-        yield session, root
+        yield session, root, p_stage
     finally:
         session.close()
         for proc in (measure, stage):
@@ -72,9 +75,23 @@ def _job(session, kind: str, payload: dict | None = None, timeout: float = 400.0
 
 @pytest.fixture(scope="module")
 def measured(rig):
-    session, _ = rig
+    session, _, _ = rig
+    notices = []
+    sub = session.declare_subscriber(
+        bus.measure_key(STAGE, "datasets"),
+        lambda sample: notices.append(bus.decode_json(sample.payload.to_bytes())),
+    )
     frd = FRD.load(_job(session, "frd", {"name": "frd"})["path"])
     spectra = [Spectra.load(_job(session, "spectra", {"name": f"scan{i}"})["path"]) for i in (1, 2)]
+    deadline = time.monotonic() + 10
+    while len(notices) < 3 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    sub.undeclare()
+    assert [(n["kind"], n["name"]) for n in notices] == [
+        ("frd", "frd"),
+        ("spectra", "scan1"),
+        ("spectra", "scan2"),
+    ]
     return frd, spectra
 
 
@@ -108,7 +125,7 @@ def test_two_identical_scans_agree_apart_from_noise(measured):
 
 
 def test_design_on_measured_data_lowers_the_measured_frobenius_figure(rig, measured):
-    session, _ = rig
+    session, _, _ = rig
     frd, (s1, _) = measured
     config = DesignConfig(axes={a: AxisConfig(None, 3, 0.5) for a in ("x", "z", "theta_x", "theta_y")})
     result = design([frd], s1, config)
@@ -124,3 +141,60 @@ def test_design_on_measured_data_lowers_the_measured_frobenius_figure(rig, measu
         f"(predicted {100 * predicted:.1f} %)"
     )
     assert ratio < 1.0
+
+
+def test_sidecars_say_how_it_was_measured(rig, measured):
+    _, root, _ = rig
+    frd_side = json.loads((root / "data" / "frd.json").read_text())
+    assert frd_side["kind"] == "frd" and len(frd_side["experiments"]) == 6 and frd_side["lines"] == 333
+    scan_side = json.loads((root / "data" / "scan1.json").read_text())
+    assert scan_side["detrend"] == "linear" and scan_side["filter"] is None
+    assert np.array(scan_side["rms_time"]).shape == (6, 8)
+    assert not list((root / "data").glob(".*tmp*"))  # atomic writes leave no temporaries
+
+
+def test_measure_cli_against_the_running_stage(rig, tmp_path):
+    _, _, p_stage = rig
+    out = tmp_path / "cli-scan.npz"
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "measure",
+            "spectra",
+            "--stage",
+            STAGE,
+            "--connect",
+            f"tcp/127.0.0.1:{p_stage}",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    assert Spectra.load(out).regions == tuple(f"r{k}" for k in range(1, 9))
+    assert json.loads(out.with_suffix(".json").read_text())["kind"] == "spectra"
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "measure",
+            "frd",
+            "--stage",
+            "nobody",
+            "--connect",
+            f"tcp/127.0.0.1:{p_stage}",
+            "--out",
+            str(tmp_path / "x.npz"),
+            "--wait",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 1 and "stage nobody is not alive" in res.stderr

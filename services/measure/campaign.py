@@ -72,6 +72,7 @@ class SpectraMeasurement:
             "rms_time": self.rms.tolist(),
             "filter": self.filter,
             "window": "rectangular, last 0.5 s of each region's constant-velocity segment",
+            "detrend": SCAN_DETREND,
         }
 
 
