@@ -1,7 +1,7 @@
 """Synthetic 2-DOF (``x``, ``theta_y``) example: FRD + error spectra + a design config.
 
 A translation/pitch stage (rigid body with a centre-of-gravity offset that couples the axes, one
-flexible mode at 180 Hz) under decentralized PID + lead + low-pass control, as in the conference
+flexible mode at 180 Hz) under decentralized PI + lead + low-pass control, as in the conference
 paper's simulation. Disturbance peaks at a few frequencies in 1-20 Hz vary in amplitude and phase
 over 12 scan regions; a weak broadband floor is added. Everything is deterministic for a seed.
 """
@@ -97,7 +97,7 @@ class StageModel:
         return StateSpace(A, B, C, np.zeros((n, n)))
 
     def controller(self) -> StateSpace:
-        """Decentralized PID + lead + 2nd-order low-pass per axis, crossover at ``bandwidth_hz``."""
+        """Decentralized PI + lead + 2nd-order low-pass per axis, crossover at ``bandwidth_hz``."""
         blocks = []
         for g, f_c in zip(np.diag(self.rigid_gain), self.bandwidth_hz, strict=True):
             wc, a = 2 * np.pi * f_c, 12.0

@@ -149,3 +149,47 @@ def test_filters_export(tmp_path):
     assert "#define STAGEHIL_FILTERS_SAMPLE_RATE_HZ 10000.0" in (tmp_path / "d.h").read_text()
     bad = _run("filters", "export", "--design", str(tmp_path / "nope.json"), "--rate", "1e4", cwd=tmp_path)
     assert bad.returncode == 2 and "nope.json" in bad.stderr
+
+
+def test_design_refuses_an_unwritable_output_before_computing(tmp_path):
+    _run("example", "--out", str(tmp_path), cwd=tmp_path)
+    res = _run(
+        "design",
+        "--frd",
+        str(tmp_path / "frd.npz"),
+        "--spectra",
+        str(tmp_path / "spectra.npz"),
+        "--config",
+        str(tmp_path / "design.toml"),
+        "--out",
+        str(tmp_path / "nodir" / "r.json"),
+        cwd=tmp_path,
+    )
+    assert res.returncode == 2 and "does not exist" in res.stderr and "iteration" not in res.stdout
+
+
+def test_filters_export_refuses_bad_requests(tmp_path):
+    _run("example", "--out", str(tmp_path), cwd=tmp_path)
+    _run(
+        "design",
+        "--frd",
+        str(tmp_path / "frd.npz"),
+        "--spectra",
+        str(tmp_path / "spectra.npz"),
+        "--config",
+        str(tmp_path / "design.toml"),
+        "--out",
+        str(tmp_path / "r.json"),
+        "--quiet",
+        cwd=tmp_path,
+    )
+    res = _run("filters", "export", "--design", str(tmp_path / "r.json"), "--rate", "30", cwd=tmp_path)
+    assert res.returncode == 2 and "rate / 2 = 15.0 Hz" in res.stderr
+    data = json.loads((tmp_path / "r.json").read_text())
+    data["stability"]["optimized"]["verdict"] = "inconclusive"
+    (tmp_path / "u.json").write_text(json.dumps(data))
+    res = _run("filters", "export", "--design", str(tmp_path / "u.json"), "--rate", "1e4", cwd=tmp_path)
+    assert res.returncode == 2 and "certified 'inconclusive', not 'stable'" in res.stderr
+    (tmp_path / "bad.json").write_text("{")
+    res = _run("filters", "export", "--design", str(tmp_path / "bad.json"), "--rate", "1e4", cwd=tmp_path)
+    assert res.returncode == 2 and "not JSON" in res.stderr

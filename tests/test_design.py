@@ -5,7 +5,6 @@ cvxpy formulation of the same subproblem."""
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import tomllib
 
 import numpy as np
@@ -14,6 +13,7 @@ import pytest
 from services.design.ccp import _solve_step
 from services.design.config import AxisConfig, ConfigError, DesignConfig, config_from_dict
 from services.design.engine import design, prepare
+from services.design.metrics import scaling
 from services.design.reference import reference_step
 from services.examples import EXAMPLE_CONFIG, PEAKS_HZ, synthetic_data, two_dof_model
 from services.frd import FRD
@@ -89,13 +89,39 @@ def test_infeasible_initial_design_is_repaired(example, result, config):
     )
 
 
-def test_optimized_improves_and_gamma_is_monotone(result):
+def test_optimized_improves(result):
     m = result.metrics
     assert result.ccp.status == "converged"
     assert m["optimized"].fro_integral < m["initial"].fro_integral < m["without"].fro_integral
-    gammas = [it.gamma for it in result.ccp.iterations[1:]]
-    assert all(b >= a * (1 - 1e-9) for a, b in itertools.pairwise(gammas))
     assert result.stability["optimized"].verdict == "stable"
+
+
+def test_each_step_is_a_lower_bound_that_does_not_lose_ground(example, config, result):
+    """The CCP property, checked on the subproblems themselves: at a feasible ``rho_k`` the LP optimum
+    is at least ``gamma(rho_k)`` (``rho_k`` is LP-feasible, the bound is tight there), and the true
+    objective at the LP's solution is at least the LP optimum (the tangent is a lower bound)."""
+    frd, spectra = example
+    problem = prepare([frd], spectra, config).problem
+    for rho_k in result.ccp.history:
+        x, _ = _solve_step(problem, rho_k, None)
+        gamma_lp, rho_next = x[-1], x[:-1] / problem.scale
+        assert gamma_lp >= problem.gamma(rho_k) * (1 - 1e-6)
+        assert problem.gamma(rho_next) >= gamma_lp * (1 - 1e-9)
+
+
+def test_problem_X_equals_a_direct_computation(example, config, result):
+    """``X(rho) = D^+ (I + G F) W`` from the problem's precomputed arrays vs numpy from scratch."""
+    frd, spectra = example
+    problem = prepare([frd], spectra, config).problem
+    rho = result.ccp.rho
+    band = spectra.band(config.band_hz)
+    G = frd.at(band.freq_hz)
+    E0 = band.spectra
+    D = E0 + G @ E0
+    w = scaling(spectra.spectra, config.scaling)
+    F = result.optimized.response(band.freq_hz, frd.axes)
+    direct = np.linalg.pinv(D) @ (np.eye(2) + G * F[:, None, :]) * w[None, None, :]
+    np.testing.assert_allclose(problem.X(rho), direct, rtol=1e-9, atol=1e-12 * np.abs(direct).max())
 
 
 def test_result_json_schema(result):
@@ -153,13 +179,11 @@ def test_robust_design_with_two_frds(example, config):
         for f in (frd, frd2):
             for gain_ratio, phase in _true_constraint_margins(f, _bank(res, rho), config.v_s).values():
                 assert gain_ratio >= 1 - GAIN_TOL and phase <= np.pi / 2 + 1e-9
-    # the nominal-only design violates the second plant's constraints somewhere: robustness costs
+    # the nominal-only design violates the heavier plant's gain constraint on x: robustness is not free
     nominal = design([frd], spectra, config)
     worst = min(r for r, _ in _true_constraint_margins(frd2, nominal.optimized, config.v_s).values())
-    assert (
-        worst < 1
-        or res.metrics["optimized"].fro_integral >= nominal.metrics["optimized"].fro_integral * 0.999
-    )
+    assert worst < 1 - 1e-3
+    assert res.metrics["optimized"].fro_integral > nominal.metrics["optimized"].fro_integral
 
 
 def test_infeasible_config_names_the_axis(example, config):
@@ -192,11 +216,14 @@ def test_resonance_outside_frd_band(example):
         design([frd], spectra, cfg)
 
 
-def test_working_set_lp_equals_the_full_lp(example, config, result):
+@pytest.mark.parametrize(("objective", "v_u"), [("frobenius", None), ("row-l1", None), ("frobenius", 1.5)])
+def test_working_set_lp_equals_the_full_lp(example, config, objective, v_u):
     """Same optimum as the full problem (all rows of every frequency), independently formulated."""
     frd, spectra = example
-    problem = prepare([frd], spectra, config).problem
-    for rho_k in (result.ccp.history[0], result.ccp.history[1], result.ccp.history[-1]):
+    cfg = dataclasses.replace(config, objective=objective, v_u=v_u)
+    res = design([frd], spectra, cfg)
+    problem = prepare([frd], spectra, cfg).problem
+    for rho_k in (res.ccp.history[0], res.ccp.history[-1]):
         x, _ = _solve_step(problem, rho_k, None)
         gamma_full, _ = reference_step(problem, rho_k)
         assert x[-1] == pytest.approx(gamma_full, rel=1e-5)
@@ -223,3 +250,53 @@ def test_coarse_frd_grid_is_densified_at_the_filter_peaks(example, config):
     exact = FRD(fine, model.open_loop(fine), model.axes, model.axes, source="exact")
     for gain_ratio, phase in _true_constraint_margins(exact, res.optimized, config.v_s).values():
         assert gain_ratio >= 1 - 2e-3 and phase <= np.pi / 2 + 1e-3  # up to the interpolation error of G
+
+
+def test_unstable_certificate_falls_back_to_no_filter(example, config, monkeypatch):
+    """If no iterate passes the MIMO certificate the design fails and returns no filter, never an
+    uncertified bank (here the certificate is made to reject every non-trivial bank)."""
+    from services.design import engine
+
+    real = engine.certify_bank
+
+    def rejecting(frds, bank):
+        cert = real(frds, bank)
+        if any(r.rho1 or r.rho2 for rs in bank.filters.values() for r in rs):
+            return dataclasses.replace(cert, verdict="unstable", reason="rejected for the test")
+        return cert
+
+    monkeypatch.setattr(engine, "certify_bank", rejecting)
+    frd, spectra = example
+    res = design([frd], spectra, config)
+    assert res.ccp.status == "failed" and not res.ok
+    assert "no iterate passed the MIMO certificate" in res.ccp.message
+    assert np.all(res.ccp.rho == 0) and res.stability["optimized"].verdict == "stable"
+
+
+def test_too_many_auto_resonances_names_the_axis(example, config):
+    frd, spectra = example
+    cfg = dataclasses.replace(config, axes={"theta_y": AxisConfig(None, 400, 0.5)})
+    with pytest.raises(ValueError, match=r'axes.theta_y: resonances_hz = "auto": only \d+ peaks'):
+        design([frd], spectra, cfg)
+
+
+def test_low_frequency_extension_agrees_with_data_that_reaches_dc(example, result):
+    """Certificates from an FRD starting at 0.5 Hz (extrapolated below, T ~ I there) equal those from
+    the same loop measured down to 1 mHz, for stable and destabilizing scalings of the filters."""
+    from services.design.engine import certify_bank, low_frequency_extension
+
+    model = two_dof_model()
+    short = np.logspace(np.log10(0.5), np.log10(3000.0), 2000)
+    full = np.logspace(-3, np.log10(3000.0), 3000)
+    frd_short = FRD(short, model.open_loop(short), model.axes, model.axes, source="short")
+    frd_full = FRD(full, model.open_loop(full), model.axes, model.axes, source="full")
+    assert low_frequency_extension(frd_short) is not None
+    verdicts = []
+    for scale in (1.0, 5.0, 30.0, 200.0, -3.0):
+        bank = result.optimized
+        for axis in bank.axes:
+            bank = bank.with_rho(axis, scale * bank.rho(axis))
+        a, b = certify_bank([frd_short], bank), certify_bank([frd_full], bank)
+        assert a.verdict == b.verdict, (scale, a.reason, b.reason)
+        verdicts.append(a.verdict)
+    assert verdicts == ["stable", "stable", "unstable", "unstable", "unstable"]

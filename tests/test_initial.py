@@ -104,6 +104,17 @@ def _frd(freq: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return a[None] + freq[:, None, None] * b[None]
 
 
+def _polar_interp(f0: float, freq: np.ndarray, g: np.ndarray) -> complex:
+    """The documented FRD interpolation written out: log-magnitude and phase linear in f."""
+    i = int(np.searchsorted(freq, f0))
+    if freq[i] == f0:
+        return complex(g[i])
+    t = (f0 - freq[i - 1]) / (freq[i] - freq[i - 1])
+    mag = abs(g[i - 1]) ** (1 - t) * abs(g[i]) ** t
+    phase = np.angle(g[i - 1]) + t * np.angle(g[i] / g[i - 1])
+    return complex(mag * np.exp(1j * phase))
+
+
 def test_initial_filters_on_and_off_grid():
     rng = np.random.default_rng(1)
     freq = np.linspace(1.0, 20.0, 96)
@@ -114,14 +125,12 @@ def test_initial_filters_on_and_off_grid():
     for axis, frs in (("x", [4.2]), ("z", [freq[10], 13.37])):
         k = AXES.index(axis)
         for r, fr in zip(bank.filters[axis], frs, strict=True):
-            lam = (fr - freq[0]) / (freq[-1] - freq[0])  # G is affine in f: exact value at fr
-            g_exact = complex((1 - lam) * G[0, k, k] + lam * G[-1, k, k])
-            want = stable_resonant_mode(g_exact, fr, 0.01, 2.0)
+            want = stable_resonant_mode(_polar_interp(fr, freq, G[:, k, k]), fr, 0.01, 2.0)
             assert r.f_hz == fr and r.zeta == 0.01
             np.testing.assert_allclose([r.rho1, r.rho2], want, rtol=1e-9)
     # a single mode on "x": the SISO property holds exactly at f_r with the designed bank
     k = AXES.index("x")
-    g = complex(np.interp(4.2, freq, G[:, k, k].real) + 1j * np.interp(4.2, freq, G[:, k, k].imag))
+    g = _polar_interp(4.2, freq, G[:, k, k])
     F = bank.response([4.2], ("x",))[0, 0]
     assert abs(1 / (1 + g * F)) == pytest.approx(abs(1 / (1 + g)) / 2.0, rel=1e-9)
 

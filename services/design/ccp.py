@@ -134,28 +134,31 @@ class DesignProblem:
         """``1 + G_jj F_j(rho)`` on the FRD grid, (n_c,)."""
         return 1.0 + loop.g * (1.0 + _cmv(loop.phi, rho[self.slices[loop.axis]]))
 
-    def violation(self, rho: np.ndarray, rtol: float = 0.0) -> str | None:
+    def violation(self, rho: np.ndarray) -> str | None:
         """None if ``rho`` satisfies every true constraint, else a message naming the worst one."""
         for loop in self.loops:
             z = self.z(loop, rho)
             name = self.axes[loop.axis].name
             base = 1.0 + loop.g
             checks = [
-                ("gain |1 + G F| >= |w_s|", np.abs(z) - loop.ws * (1 - rtol), loop.ws),
+                ("gain |1 + G F| >= |w_s|", np.abs(z) - loop.ws, loop.ws, "|w_s|"),
                 (
                     "phase Re(conj(1 + G)(1 + G F)) >= 0",
-                    np.real(np.conj(base) * z) / np.abs(base) + rtol,
+                    np.real(np.conj(base) * z) / np.abs(base),
                     np.ones_like(loop.ws),
+                    None,
                 ),
             ]
             if loop.wu is not None:
-                checks.append(("lower bound |1 + G F| <= |w_u|", loop.wu * (1 + rtol) - np.abs(z), loop.ws))
-            for what, margin, ref in checks:
+                checks.append(("lower bound |1 + G F| <= |w_u|", loop.wu - np.abs(z), loop.ws, "|w_u|"))
+            for what, margin, ref, bound in checks:
                 i = int(np.argmin(margin / ref))
                 if margin[i] < 0:
+                    value = {"|w_s|": loop.ws, "|w_u|": loop.wu}.get(bound) if bound else None
+                    limit = f", {bound} = {value[i]:.4g}" if value is not None else ""
                     return (
                         f"axis {name}: {what} violated at {loop.freq_hz[i]:.4g} Hz (FRD {loop.frd}, "
-                        f"|1 + G F| = {abs(z[i]):.4g}, |w_s| = {loop.ws[i]:.4g})"
+                        f"|1 + G F| = {abs(z[i]):.4g}{limit})"
                     )
         return None
 
@@ -323,6 +326,7 @@ def run_ccp(
                 feasible, prev_gamma = True, problem.gamma(rho)
                 history.append(rho.copy())
                 note = f"restarted from {alpha:.3g} x initial (subproblem {exc.status} at the initial point)"
+                iterations.append(Iterate(0, prev_gamma, 0.0, 0, note))
                 x_new, warm = _solve_step(problem, rho, None)
         except (SubproblemError, ValueError) as exc:
             return _failed(problem, history, iterations, k, exc)
@@ -399,7 +403,9 @@ def _failed(
     else:
         message = f"iteration {k}: {exc}"
     if history:
-        message += f"; returning the last feasible iterate (iteration {iterations[-1].k})"
+        last = iterations[-1]
+        label = f"iteration {last.k}" + (f", {last.note}" if last.note else "")
+        message += f"; returning the last feasible iterate ({label})"
     else:
         message += "; returning no filter (rho = 0)"
     return CCPResult(rho, iterations, "failed", message, history or [rho])

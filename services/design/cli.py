@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from services.datafile import write_json_atomic
+import numpy as np
+
+from services.datafile import DataError, write_json_atomic
 from services.design.ccp import Iterate
 from services.design.config import ConfigError, load_config
 from services.design.engine import design
@@ -24,10 +27,24 @@ def _progress(it: Iterate) -> None:
     )
 
 
+def _writable(path: Path) -> str | None:
+    """None if ``path`` can be written, else why not (checked before a long computation)."""
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        return f"{path}: the directory {parent} does not exist"
+    if not os.access(parent, os.W_OK):
+        return f"{path}: the directory {parent} is not writable"
+    return None
+
+
 def run_design(
     frd_paths: Sequence[Path], spectra_path: Path, config_path: Path, out: Path, quiet: bool = False
 ) -> int:
     """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input)."""
+    problem = _writable(out)
+    if problem:
+        print(f"stagehil design: error: {problem}", file=sys.stderr)
+        return 2
     try:
         frds = [FRD.load(p) for p in frd_paths]
         spectra = Spectra.load(spectra_path)
@@ -38,7 +55,10 @@ def run_design(
                 f"{len(frds)} FRD(s), {len(spectra.regions)} regions, axes {', '.join(config.axes)}"
             )
         result = design(frds, spectra, config, progress=None if quiet else _progress)
-    except (ConfigError, ValueError) as exc:
+    except np.linalg.LinAlgError as exc:
+        print(f"stagehil design: error: numerical failure ({exc})", file=sys.stderr)
+        return 1
+    except (DataError, ConfigError, ValueError) as exc:
         print(f"stagehil design: error: {exc}", file=sys.stderr)
         return 2
     write_json_atomic(out, result.to_json())
@@ -53,6 +73,12 @@ def run_design(
     if not result.ok:
         print(f"stagehil design: error: {result.ccp.message}", file=sys.stderr)
         return 1
+    if result.stability["optimized"].verdict != "stable":
+        print(
+            f"stagehil design: warning: the optimized filters are not certified stable "
+            f"({result.stability['optimized'].verdict}); a stage will refuse them",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -64,21 +90,50 @@ def run_export(
     header_out: Path | None,
     band_hz: tuple[float, float],
 ) -> int:
-    """``stagehil filters export``: discretize a designed bank (Tustin, pre-warped) and write it."""
+    """``stagehil filters export``: discretize a designed bank (Tustin, pre-warped) and write it.
+
+    ``sample_rate_hz`` in Hz; ``band_hz`` (Hz) where the discrete/continuous deviation is reported.
+    Refuses (exit 2) a bank whose certificate is not ``stable`` or a band above Nyquist."""
     from services.discrete import discretize, max_relative_deviation
     from services.filters import FilterBank
 
+    where = f"stagehil filters export: error: {design_path}"
+    lo, hi = band_hz
+    if not 0 < lo < hi <= sample_rate_hz / 2:
+        print(
+            f"stagehil filters export: error: --band {lo} {hi} must satisfy 0 < low < high <= rate / 2 "
+            f"= {sample_rate_hz / 2} Hz",
+            file=sys.stderr,
+        )
+        return 2
+    for path in (json_out, header_out):
+        problem = _writable(path) if path is not None else None
+        if problem:
+            print(f"stagehil filters export: error: {problem}", file=sys.stderr)
+            return 2
     try:
         data = json.loads(Path(design_path).read_text())
+        verdict = data.get("stability", {}).get(which, {}).get("verdict")
+        if verdict != "stable":
+            print(
+                f"{where}: the {which} filters are certified {verdict!r}, not 'stable'; not exported",
+                file=sys.stderr,
+            )
+            return 2
         bank = FilterBank.from_json(data["filters"][which])
         dbank = discretize(bank, sample_rate_hz)
-    except (OSError, KeyError, ValueError) as exc:
-        print(f"stagehil filters export: error: {design_path}: {exc!r}", file=sys.stderr)
+    except OSError as exc:
+        print(f"{where}: {exc.strerror}", file=sys.stderr)
+        return 2
+    except json.JSONDecodeError as exc:
+        print(f"{where}: not JSON ({exc})", file=sys.stderr)
+        return 2
+    except (KeyError, TypeError, AttributeError, ValueError) as exc:
+        print(f"{where}: not a stagehil design result with filters.{which} ({exc})", file=sys.stderr)
         return 2
     for axis, dev in max_relative_deviation(bank, dbank, band_hz).items():
         print(
-            f"{axis}: {len(bank.filters[axis])} sections, max |F_d - F_c| / |F_c| on "
-            f"{band_hz[0]}-{band_hz[1]} Hz = {dev:.3g}"
+            f"{axis}: {len(bank.filters[axis])} sections, max |F_d - F_c| / |F_c| on {lo}-{hi} Hz = {dev:.3g}"
         )
     if json_out is not None:
         write_json_atomic(json_out, dbank.to_json())

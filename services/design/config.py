@@ -19,8 +19,9 @@ resonances_hz = [3.3, 8.9, 12.6]     # or "auto" with n_resonances = 3 (and min_
 from __future__ import annotations
 
 import math
+import numbers
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,63 @@ OBJECTIVES = ("frobenius", "row-l1")
 
 
 class ConfigError(ValueError):
-    """Invalid design configuration; the message names the key."""
+    """Invalid design configuration; the message names the file (if any) and the key."""
+
+
+def _show(value: Any) -> str:
+    """A value as the user wrote it (TOML/JSON spelling for booleans)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value)
+
+
+def _number(
+    value: Any,
+    name: str,
+    *,
+    kind: type = float,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    finite: bool = True,
+) -> Any:
+    """Return ``value`` as ``kind`` (float or int) if it is such a number within the bounds.
+
+    Booleans and strings are refused (``true`` is not 1, ``"1.01"`` is not 1.01); ``kind=int``
+    refuses non-integers; ``finite`` refuses NaN and +-Inf. ``name`` is the key, e.g. ``design.tolerance``,
+    and the message reads ``design.tolerance must be > 1 (a finite number), got '1.01'``.
+    """
+    if gt is not None and lt is not None:
+        bound = f"in ({gt:g}, {lt:g})"
+    else:
+        parts = [f"> {gt:g}" if gt is not None else "", f">= {ge:g}" if ge is not None else ""]
+        parts.append(f"< {lt:g}" if lt is not None else "")
+        bound = " and ".join(p for p in parts if p)
+    noun = "an integer" if kind is int else "a finite number" if finite else "a number"
+    want = f"{bound} ({noun})" if bound else noun
+
+    def fail() -> ConfigError:
+        return ConfigError(f"{name} must be {want}, got {_show(value)}")
+
+    is_number = isinstance(value, numbers.Integral if kind is int else numbers.Real)
+    if isinstance(value, bool) or not is_number:
+        raise fail()
+    out = kind(value)
+    if math.isnan(out) or (finite and not math.isfinite(out)):
+        raise fail()
+    if (
+        (gt is not None and not out > gt)
+        or (ge is not None and not out >= ge)
+        or (lt is not None and not out < lt)
+    ):
+        raise fail()
+    return out
+
+
+def _choice(value: Any, name: str, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ConfigError(f"{name} must be one of {choices}, got {_show(value)}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -47,6 +104,41 @@ class AxisConfig:
     @property
     def auto(self) -> bool:
         return self.resonances_hz is None
+
+    def checked(self, name: str) -> AxisConfig:
+        """This axis with every field validated and normalized; errors name ``axes.<name>.<key>``."""
+        where = f"axes.{name}"
+        sep = _number(self.min_separation_hz, f"{where}.min_separation_hz", ge=0.0)
+        zeta = None if self.zeta is None else _number(self.zeta, f"{where}.zeta", gt=0.0, lt=1.0)
+        if self.resonances_hz is None:
+            n = self.n_resonances
+            if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
+                raise ConfigError(
+                    f'{where}.n_resonances must be an integer >= 1 for resonances_hz = "auto", got {_show(n)}'
+                )
+            return AxisConfig(None, int(self.n_resonances), sep, zeta)
+        res = self.resonances_hz
+        if isinstance(res, str | bytes) or not isinstance(res, Sequence) or not res:
+            raise ConfigError(
+                f'{where}.resonances_hz must be a non-empty list of Hz or "auto", got {_show(res)}'
+            )
+        freqs = []
+        for i, f in enumerate(res):
+            try:
+                freqs.append(_number(f, f"{where}.resonances_hz[{i}]", gt=0.0))
+            except ConfigError:
+                raise ConfigError(
+                    f"{where}.resonances_hz[{i}] must be a positive frequency (Hz), got {_show(f)}"
+                ) from None
+        seen: dict[float, int] = {}
+        for i, f in enumerate(freqs):
+            if f in seen:
+                raise ConfigError(
+                    f"{where}.resonances_hz has duplicate frequency {f} Hz at index {i} "
+                    f"(first at {seen[f]}): {freqs}"
+                )
+            seen[f] = i
+        return AxisConfig(tuple(freqs), self.n_resonances, sep, zeta)  # n_resonances unused here
 
 
 @dataclass(frozen=True)
@@ -65,93 +157,107 @@ class DesignConfig:
     scaling: str = "rms"
 
     def __post_init__(self) -> None:
-        if self.objective not in OBJECTIVES:
-            raise ConfigError(f"design.objective must be one of {OBJECTIVES}, got {self.objective!r}")
-        lo, hi = self.band_hz
-        if not (0 < lo < hi and math.isfinite(hi)):
-            raise ConfigError(
-                f"design.band_hz must be [low, high] with 0 < low < high, got {list(self.band_hz)}"
-            )
-        if not self.tolerance > 1.0:
-            raise ConfigError(
-                f"design.tolerance must be > 1 (ratio of successive gammas), got {self.tolerance}"
-            )
-        if self.max_iterations < 1:
-            raise ConfigError(f"design.max_iterations must be >= 1, got {self.max_iterations}")
-        if not 0 < self.zeta < 1:
-            raise ConfigError(f"design.zeta must be in (0, 1), got {self.zeta}")
-        if not self.K >= 1.0:
-            raise ConfigError(f"design.K must be >= 1, got {self.K}")
-        if not self.v_s > 0:
-            raise ConfigError(f"design.v_s must be > 0, got {self.v_s}")
-        if self.v_u is not None and not self.v_u > 0:
-            raise ConfigError(f"design.v_u must be > 0, got {self.v_u}")
-        if self.scaling not in SCALINGS:
-            raise ConfigError(f"design.scaling must be one of {SCALINGS}, got {self.scaling!r}")
+        put = object.__setattr__
+        put(self, "objective", _choice(self.objective, "design.objective", OBJECTIVES))
+        put(self, "band_hz", _band(self.band_hz))
+        put(self, "tolerance", _number(self.tolerance, "design.tolerance", gt=1.0))
+        put(self, "max_iterations", _number(self.max_iterations, "design.max_iterations", kind=int, ge=1))
+        put(self, "zeta", _number(self.zeta, "design.zeta", gt=0.0, lt=1.0))
+        put(self, "K", _number(self.K, "design.K", ge=1.0))
+        put(self, "v_s", _number(self.v_s, "design.v_s", gt=0.0))
+        if self.v_u is not None:
+            put(self, "v_u", _number(self.v_u, "design.v_u", gt=0.0))
+        put(self, "scaling", _choice(self.scaling, "design.scaling", SCALINGS))
+        if not isinstance(self.axes, Mapping):
+            raise ConfigError(f"axes must map axis names to AxisConfig, got {_show(self.axes)}")
         if not self.axes:
             raise ConfigError("no [axes.<name>] section: nothing to design")
+        axes = {}
         for name, ax in self.axes.items():
             if name not in AXES:
                 raise ConfigError(f"[axes.{name}]: unknown axis; known axes are {AXES}")
-            if ax.zeta is not None and not 0 < ax.zeta < 1:
-                raise ConfigError(f"axes.{name}.zeta must be in (0, 1), got {ax.zeta}")
+            if not isinstance(ax, AxisConfig):
+                raise ConfigError(f"[axes.{name}] must be an AxisConfig, got {_show(ax)}")
+            axes[name] = ax.checked(name)
+        put(self, "axes", axes)
 
     def zeta_of(self, axis: str) -> float:
         z = self.axes[axis].zeta
         return self.zeta if z is None else z
 
 
-def _axis_from_toml(name: str, table: Mapping[str, Any]) -> AxisConfig:
-    allowed = {"resonances_hz", "n_resonances", "min_separation_hz", "zeta"}
-    unknown = sorted(set(table) - allowed)
+def _band(band: Any) -> tuple[float, float]:
+    if isinstance(band, str | bytes) or not isinstance(band, Sequence) or len(band) != 2:
+        raise ConfigError(f"design.band_hz must be [low, high] in Hz, got {_show(band)}")
+    lo = _number(band[0], "design.band_hz[0]", gt=0.0)
+    hi = _number(band[1], "design.band_hz[1]", gt=0.0)
+    if not lo < hi:
+        raise ConfigError(f"design.band_hz must be [low, high] with 0 < low < high, got {[lo, hi]}")
+    return (lo, hi)
+
+
+_AXIS_KEYS = ("resonances_hz", "n_resonances", "min_separation_hz", "zeta")
+_DESIGN_KEYS = ("objective", "band_hz", "tolerance", "max_iterations", "zeta", "K", "v_s", "v_u", "scaling")
+
+
+def _axis_from_toml(name: str, table: Any) -> AxisConfig:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"[axes.{name}] must be a table (with resonances_hz = ...), got {_show(table)}")
+    unknown = sorted(set(table) - set(_AXIS_KEYS))
     if unknown:
-        raise ConfigError(f"[axes.{name}]: unknown key {unknown[0]!r}; allowed {sorted(allowed)}")
+        raise ConfigError(f"[axes.{name}]: unknown key {unknown[0]!r}; allowed {sorted(_AXIS_KEYS)}")
     if "resonances_hz" not in table:
         raise ConfigError(f"[axes.{name}]: missing 'resonances_hz' (a list of Hz or \"auto\")")
     res = table["resonances_hz"]
+    sep = table.get("min_separation_hz", 0.5)
     zeta = table.get("zeta")
-    sep = float(table.get("min_separation_hz", 0.5))
     if res == "auto":
-        n = table.get("n_resonances")
-        if not isinstance(n, int) or n < 1:
-            raise ConfigError(f'[axes.{name}]: resonances_hz = "auto" needs n_resonances >= 1, got {n!r}')
-        return AxisConfig(None, n, sep, zeta)
-    if not isinstance(res, list) or not res or not all(isinstance(f, int | float) for f in res):
-        raise ConfigError(f'axes.{name}.resonances_hz must be a non-empty list of Hz or "auto", got {res!r}')
-    freqs = tuple(float(f) for f in res)
-    for i, f in enumerate(freqs):
-        if not (f > 0 and math.isfinite(f)):
-            raise ConfigError(f"axes.{name}.resonances_hz[{i}] must be a positive frequency, got {f}")
-    if len(set(freqs)) != len(freqs):
-        raise ConfigError(f"axes.{name}.resonances_hz has duplicate frequencies: {list(freqs)}")
-    return AxisConfig(freqs, len(freqs), sep, zeta)
+        if "n_resonances" not in table:
+            raise ConfigError(f'[axes.{name}]: resonances_hz = "auto" needs n_resonances >= 1 (missing)')
+        return AxisConfig(None, table["n_resonances"], sep, zeta)
+    if isinstance(res, str) or not isinstance(res, list) or not res:
+        raise ConfigError(
+            f'axes.{name}.resonances_hz must be a non-empty list of Hz or "auto", got {_show(res)}'
+        )
+    axis = AxisConfig(tuple(res), len(res), sep, zeta).checked(name)
+    if "n_resonances" in table:
+        n = _number(table["n_resonances"], f"axes.{name}.n_resonances", kind=int, ge=1)
+        if n != len(res):
+            raise ConfigError(
+                f"axes.{name}.n_resonances = {n} disagrees with the {len(res)} frequencies in "
+                f"resonances_hz (omit n_resonances with an explicit list)"
+            )
+    return axis
 
 
 def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> DesignConfig:
-    """Build a DesignConfig from parsed TOML/JSON (``{"design": {...}, "axes": {...}}``)."""
-    unknown = sorted(set(data) - {"design", "axes"})
-    if unknown:
-        raise ConfigError(f"{source}: unknown section [{unknown[0]}]; expected [design] and [axes.<name>]")
-    design = dict(data.get("design", {}))
-    known = {"objective", "band_hz", "tolerance", "max_iterations", "zeta", "K", "v_s", "v_u", "scaling"}
-    bad = sorted(set(design) - known)
-    if bad:
-        raise ConfigError(f"{source}: unknown key design.{bad[0]}; allowed {sorted(known)}")
-    if "band_hz" in design:
-        band = design["band_hz"]
-        if not isinstance(band, list | tuple) or len(band) != 2:
-            raise ConfigError(f"{source}: design.band_hz must be [low, high], got {band!r}")
-        design["band_hz"] = (float(band[0]), float(band[1]))
-    axes_table = data.get("axes", {})
-    if not isinstance(axes_table, Mapping):
-        raise ConfigError(f"{source}: [axes] must be tables [axes.<name>]")
-    axes = {name: _axis_from_toml(name, table) for name, table in axes_table.items()}
+    """Build a DesignConfig from parsed TOML/JSON (``{"design": {...}, "axes": {...}}``).
+
+    Every error is a ConfigError whose message starts with ``source`` and names the key.
+    """
     try:
-        return DesignConfig(axes=axes, **design)
+        return _config_from_dict(data)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
-    except TypeError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
+
+
+def _config_from_dict(data: Any) -> DesignConfig:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"expected a table with [design] and [axes.<name>], got {_show(data)}")
+    unknown = sorted(set(data) - {"design", "axes"})
+    if unknown:
+        raise ConfigError(f"unknown section [{unknown[0]}]; expected [design] and [axes.<name>]")
+    design = data.get("design", {})
+    if not isinstance(design, Mapping):
+        raise ConfigError(f"[design] must be a table of settings, got design = {_show(design)}")
+    bad = sorted(set(design) - set(_DESIGN_KEYS))
+    if bad:
+        raise ConfigError(f"unknown key design.{bad[0]}; allowed {sorted(_DESIGN_KEYS)}")
+    axes_table = data.get("axes", {})
+    if not isinstance(axes_table, Mapping):
+        raise ConfigError(f"[axes] must be tables [axes.<name>], got axes = {_show(axes_table)}")
+    axes = {name: _axis_from_toml(name, table) for name, table in axes_table.items()}
+    return DesignConfig(axes=axes, **design)
 
 
 def load_config(path: Path | str) -> DesignConfig:
@@ -163,4 +269,6 @@ def load_config(path: Path | str) -> DesignConfig:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file ({exc})") from None
     return config_from_dict(data, str(path))

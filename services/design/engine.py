@@ -84,6 +84,20 @@ def _check_frds(frds: Sequence[FRD]) -> None:
             raise DataError(f"{frd.source}: FRD {i} axes {frd.axes} differ from FRD 0 axes {frds[0].axes}")
 
 
+def _check_baseline_invertible(
+    freq_hz: np.ndarray, G: np.ndarray, source: str, max_condition: float = 1e12
+) -> None:
+    """Refuse ``G`` (n_f, n, n) where ``I + G`` is singular: ``S0 = (I + G)^-1`` and ``D`` need it."""
+    cond = np.linalg.cond(np.eye(G.shape[1]) + G)
+    bad = np.flatnonzero(~(cond < max_condition))
+    if bad.size:
+        i = int(bad[0])
+        raise DataError(
+            f"{source}: I + G is singular at {freq_hz[i]} Hz (spectra line {i}, condition number "
+            f"{cond[i]:.3g}): the baseline loop must be stable, S0 = (I + G)^-1 finite"
+        )
+
+
 def _resonances(
     config: DesignConfig, freq: np.ndarray, D_pinv: np.ndarray, axes: tuple[str, ...], frd: FRD
 ) -> dict[str, tuple[float, ...]]:
@@ -95,9 +109,12 @@ def _resonances(
         if ax.auto:
             if inverse is None:
                 inverse = inverse_disturbance_spectrum(D_pinv)
-            chosen[name] = select_resonances(
-                freq, inverse[:, axes.index(name)], ax.n_resonances, ax.min_separation_hz
-            )
+            try:
+                chosen[name] = select_resonances(
+                    freq, inverse[:, axes.index(name)], ax.n_resonances, ax.min_separation_hz
+                )
+            except ValueError as exc:
+                raise DataError(f'axes.{name}: resonances_hz = "auto": {exc}') from None
         else:
             chosen[name] = ax.resonances_hz
         for f in chosen[name]:
@@ -117,9 +134,12 @@ def initial_bank(frd: FRD, resonances: dict[str, tuple[float, ...]], config: Des
 
     pairs = []
     for name, freqs in resonances.items():
-        bank = initial_filters(
-            frd.freq_hz, frd.response, frd.axes, {name: freqs}, config.zeta_of(name), config.K, G_at=g_at
-        )
+        try:
+            bank = initial_filters(
+                frd.freq_hz, frd.response, frd.axes, {name: freqs}, config.zeta_of(name), config.K, G_at=g_at
+            )
+        except ValueError as exc:
+            raise DataError(f"axis {name}: initial design: {exc}") from None
         pairs.append((name, bank.filters[name]))
     return FilterBank(tuple(pairs))
 
@@ -240,6 +260,7 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
     nominal = frds[0]
     axes = nominal.axes
     G_all = pair(nominal, spectra)  # validates names, n_e >= n_y and the band
+    _check_baseline_invertible(spectra.freq_hz, G_all, nominal.source)
     band = spectra.band(config.band_hz)
     G_obj = nominal.at(band.freq_hz)
     D_pinv = np.linalg.pinv(disturbance(G_obj, band.spectra))  # D^+ (n_o, n_e, n_y)
@@ -264,6 +285,28 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
     )
 
 
+def _certified_fallback(
+    frds: Sequence[FRD], prep: PreparedDesign, result: CCPResult, rejected: StabilityCertificate
+) -> tuple[FilterBank, StabilityCertificate]:
+    """The latest earlier iterate certified ``stable``, or no filter (``rho = 0``, the baseline loop,
+    stable by assumption) with ``result`` marked failed. Updates ``result.rho`` and its message."""
+    for rho in reversed(result.history[:-1]):
+        cert = certify_bank(frds, prep.bank(rho))
+        if cert.verdict == "stable":
+            result.message += (
+                f"; the last iterate failed the MIMO certificate ({rejected.reason}), returned an earlier one"
+            )
+            result.rho = rho
+            return prep.bank(rho), cert
+    result.rho = np.zeros(prep.problem.n_rho)
+    result.status = "failed"
+    result.message += (
+        f"; no iterate passed the MIMO certificate (last: {rejected.reason}); returning no filter (rho = 0)"
+    )
+    bank = prep.bank(result.rho)
+    return bank, certify_bank(frds, bank)
+
+
 def design(
     frds: Sequence[FRD],
     spectra: Spectra,
@@ -285,16 +328,8 @@ def design(
     )
     optimized = prep.bank(result.rho)
     cert_opt = certify_bank(frds, optimized)
-    if cert_opt.verdict == "unstable":  # fall back to the latest iterate the certificate accepts
-        for rho in reversed(result.history[:-1]):
-            cert = certify_bank(frds, prep.bank(rho))
-            if cert.verdict != "unstable":
-                result.message += (
-                    f"; the last iterate failed the MIMO certificate ({cert_opt.reason}), "
-                    "returned an earlier one"
-                )
-                optimized, cert_opt, result.rho = prep.bank(rho), cert, rho
-                break
+    if cert_opt.verdict == "unstable":
+        optimized, cert_opt = _certified_fallback(frds, prep, result, cert_opt)
     metrics = {
         "without": prep.evaluate(None, axes),
         "initial": prep.evaluate(prep.initial, axes),

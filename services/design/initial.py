@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from services.filters import FilterBank, Resonance, _check_axes_seq
+from services.frd import interpolate_response
 
 
 def _check_positive(name: str, v: Any) -> float:
@@ -68,10 +69,6 @@ def stable_resonant_mode(G_kk_at_wr: complex, f_hz: float, zeta: float, K: float
     return rho1, rho2
 
 
-def _interp_complex(f0: float, freq: np.ndarray, y: np.ndarray) -> complex:
-    return complex(np.interp(f0, freq, y.real), np.interp(f0, freq, y.imag))
-
-
 def initial_filters(
     freq_hz: Any,
     G: np.ndarray,
@@ -86,7 +83,7 @@ def initial_filters(
     ``freq_hz`` (n_f,) strictly increasing [Hz]; ``G`` (n_f, n, n) open-loop FRD on it, rows/columns in
     ``axes`` order; ``resonances_hz`` axis -> centre frequencies [Hz]; ``zeta``, ``K`` shared by every mode.
     ``G_kk(j w_r)`` is ``G_at(f_r)[k, k]`` if ``G_at`` (f_hz -> (n, n) complex) is given, else the FRD
-    linearly interpolated in its real and imaginary parts on ``freq_hz`` (exact on grid points);
+    interpolated as ``services.frd.interpolate_response`` does (exact on grid points);
     f_r outside ``[freq_hz[0], freq_hz[-1]]`` is then a ValueError naming the axis.
 
     Each mode is designed independently from the SISO loop ``G_kk`` (as in the paper), so
@@ -135,7 +132,7 @@ def initial_filters(
                         f"{where}: outside the FRD band [{f[0]}, {f[-1]}] Hz; "
                         "cannot interpolate G (pass G_at to evaluate a model instead)"
                     )
-                g = _interp_complex(fr, f, Gm[:, k, k])
+                g = complex(interpolate_response(f, Gm[:, k, k], np.array([fr]))[0])
             else:
                 gm = np.asarray(G_at(fr))
                 if gm.shape != (n, n):

@@ -3,8 +3,8 @@
 Written directly from the papers' equations (complex affine expressions, no scaling, no working
 set), it is slow by design: the tests use it to check that the working-set Clarabel solver of
 ``services.design.lp`` reaches the same optimum, and ``benchmarks/bench_design.py`` uses it as
-the "rebuild the cvxpy problem every iteration" baseline. Only the ``frobenius`` objective with
-gain and phase constraints is covered.
+the "rebuild the cvxpy problem every iteration" baseline. Both objectives and the optional
+lower-bound cones are covered.
 """
 
 from __future__ import annotations
@@ -15,33 +15,51 @@ import numpy as np
 from services.design.ccp import DesignProblem
 
 
+def _X_columns(problem: DesignProblem, rho: cp.Variable) -> list:
+    """Column ``j`` of ``X(rho) = D^+ (I + G F(rho)) W`` as a complex cvxpy expression (n_o, n_e)."""
+    cols = []
+    for j in range(problem.X0.shape[2]):
+        owners = [i for i, a in enumerate(problem.axes) if a.index == j]
+        if owners:
+            i = owners[0]
+            fm1 = problem.phi_obj[i] @ rho[problem.slices[i]]  # F_j - 1 on the objective grid (n_o,)
+            cols.append(
+                problem.X0[:, :, j] + cp.multiply(problem.A1[:, :, j], cp.reshape(fm1, (-1, 1), order="C"))
+            )
+        else:
+            cols.append(problem.X0[:, :, j])
+    return cols
+
+
 def reference_step(problem: DesignProblem, rho_k: np.ndarray) -> tuple[float, np.ndarray]:
-    """Solve the subproblem linearized at ``rho_k``; returns ``(gamma, rho)``."""
-    if problem.objective != "frobenius":
-        raise ValueError("the reference formulation covers the 'frobenius' objective only")
+    """Solve the subproblem linearized at ``rho_k`` over every row; returns ``(gamma, rho)``.
+
+    Objective rows from the papers: ``frobenius`` (journal 21a) ``gamma <= 2 Re<X_k, X> - ||X_k||^2``
+    per frequency; ``row-l1`` (conference 23) ``gamma <= sum_j Re(conj(x_k)/|x_k| x)`` per frequency
+    and region. Constraints: gain tangent (21b / 24), exact phase, and the ``|w_u|`` cones.
+    """
     rho = cp.Variable(problem.n_rho)
     gamma = cp.Variable()
     X_k = problem.X(rho_k)
-    n_y = X_k.shape[2]
-    bound = -np.sum(np.abs(X_k) ** 2, axis=(1, 2))
-    for j in range(n_y):
-        col = problem.X0[:, :, j]
-        owners = [i for i, a in enumerate(problem.axes) if a.index == j]
-        # 2 Re<X_k, X(rho)> summed over column j, X(rho)[:, :, j] = X0 + A1 (F_j - 1)
-        term = 2 * np.real(np.sum(np.conj(X_k[:, :, j]) * col, axis=1))
-        if owners:
-            i = owners[0]
-            fm1 = problem.phi_obj[i] @ rho[problem.slices[i]]
-            c = np.sum(np.conj(X_k[:, :, j]) * problem.A1[:, :, j], axis=1)
-            bound = bound + term + 2 * cp.real(cp.multiply(c, fm1))
-        else:
-            bound = bound + term
-    constraints = [gamma <= bound]
+    cols = _X_columns(problem, rho)
+    if problem.objective == "frobenius":
+        bound = -np.sum(np.abs(X_k) ** 2, axis=(1, 2))
+        for j, col in enumerate(cols):
+            bound = bound + cp.sum(2 * cp.real(cp.multiply(np.conj(X_k[:, :, j]), col)), axis=1)
+        constraints = [gamma <= bound]
+    else:
+        mag = np.abs(X_k)
+        u = np.where(mag > 0, np.conj(X_k) / np.where(mag > 0, mag, 1.0), 0.0)
+        row_sum = sum(cp.real(cp.multiply(u[:, :, j], col)) for j, col in enumerate(cols))  # (n_o, n_e)
+        constraints = [gamma <= row_sum]
     for loop in problem.loops:
         z = 1 + loop.g + cp.multiply(loop.g, loop.phi @ rho[problem.slices[loop.axis]])
         z_k = problem.z(loop, rho_k)
         constraints.append(cp.real(cp.multiply(np.conj(z_k) / np.abs(z_k), z)) >= loop.ws)
         constraints.append(cp.real(cp.multiply(np.conj(1 + loop.g), z)) >= 0)
+        if loop.wu is not None:
+            keep = np.isfinite(loop.wu)
+            constraints.append(cp.abs(z[keep]) <= loop.wu[keep])
     prob = cp.Problem(cp.Maximize(gamma), constraints)
     prob.solve(solver=cp.CLARABEL)
     if prob.status not in ("optimal", "optimal_inaccurate"):
