@@ -53,39 +53,120 @@ def _stop_on_signals():
     return stop
 
 
+def _error(command: str, message: object, code: int) -> int:
+    """Print ``stagehil <command>: error: <message>`` to stderr; returns the exit code."""
+    print(f"stagehil {command}: error: {message}", file=sys.stderr)
+    return code
+
+
+def _zenoh_message(exc: BaseException) -> str:
+    """A zenoh error without the Rust source locations it carries."""
+    import re
+
+    text = str(exc)
+    inner = re.search(r'msg: "(.*?)(?: at \S+\.rs:\d+\.?)?"', text)
+    if inner:
+        text = inner.group(1)
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", text).strip()
+
+
+def _zenoh_config(command: str, args: argparse.Namespace):
+    """``(config, None)`` from the session arguments, or ``(None, exit code 2)`` with the message
+    printed: bad endpoints are refused before anything long (an FMU build, a measurement) starts."""
+    import zenoh
+
+    from services import bus
+
+    try:
+        return bus.zenoh_config(args.mode, tuple(args.listen), tuple(args.connect)), None
+    except (ValueError, zenoh.ZError) as exc:
+        return None, _error(command, f"bad zenoh endpoint or mode: {_zenoh_message(exc)}", 2)
+
+
 def _cmd_stage_run(args: argparse.Namespace) -> int:
+    """``stagehil stage run``: 0 after SIGINT/SIGTERM, 2 bad input (id, endpoint, parameters), 1 failed."""
+    import zenoh
+
+    from services import bus
     from services.stage.service import serve
 
-    serve(
-        args.id,
-        rate_hz=args.rate,
-        paced=args.paced,
-        mode=args.mode,
-        listen=tuple(args.listen),
-        connect=tuple(args.connect),
-        seed=args.seed,
-        noise=not args.no_noise,
-        disturbances=not args.no_disturbances,
-        batch_s=args.batch_ms / 1000.0,
-        stop=_stop_on_signals(),
-    )
+    cmd = "stage run"
+    try:
+        bus.stage_key(args.id)
+    except ValueError as exc:
+        return _error(cmd, exc, 2)
+    if not (args.rate > 0 and args.batch_ms > 0):
+        return _error(cmd, f"--rate ({args.rate} Hz) and --batch-ms ({args.batch_ms}) must be > 0", 2)
+    _, code = _zenoh_config(cmd, args)
+    if code is not None:
+        return code
+    try:
+        serve(
+            args.id,
+            rate_hz=args.rate,
+            paced=args.paced,
+            mode=args.mode,
+            listen=tuple(args.listen),
+            connect=tuple(args.connect),
+            seed=args.seed,
+            noise=not args.no_noise,
+            disturbances=not args.no_disturbances,
+            batch_s=args.batch_ms / 1000.0,
+            stop=_stop_on_signals(),
+        )
+    except zenoh.ZError as exc:  # e.g. the listen port is taken
+        return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 2)
+    except ValueError as exc:
+        return _error(cmd, exc, 2)
+    except OSError as exc:
+        return _error(cmd, exc, 1)
     return 0
 
 
 def _cmd_measure(args: argparse.Namespace) -> int:
+    """``stagehil measure frd|spectra``: 0 written, 1 measurement failed (the stage refused, lost
+    data, the estimation failed, the output could not be written), 2 bad input (stage id, endpoint,
+    --filter, --out), checked before measuring."""
     import json
 
     import zenoh
 
     from services import bus
+    from services.design.cli import _writable
     from services.measure.campaign import measure_frd, measure_spectra, write_dataset
     from services.measure.client import StageClient, StageError
     from services.measure.excitation import default_frd_experiments
+    from services.measure.service import check_design, json_safe
 
+    cmd = f"measure {args.measure_command}"
+    try:
+        bus.stage_key(args.stage)
+    except ValueError as exc:
+        return _error(cmd, exc, 2)
+    out = args.out
+    if out.suffix != ".npz":
+        return _error(cmd, f"--out {out}: a dataset is written as .npz (its .json sidecar beside it)", 2)
+    problem = _writable(out)
+    if problem:
+        return _error(cmd, problem, 2)
     design = None
     if getattr(args, "filter", None) is not None:
-        design = json.loads(args.filter.read_text())
-    with zenoh.open(bus.zenoh_config(args.mode, tuple(args.listen), tuple(args.connect))) as session:
+        try:
+            design = check_design(json.loads(args.filter.read_text()))
+        except OSError as exc:
+            return _error(cmd, f"--filter {args.filter}: {exc.strerror or exc}", 2)
+        except json.JSONDecodeError as exc:
+            return _error(cmd, f"--filter {args.filter}: not JSON ({exc})", 2)
+        except ValueError as exc:
+            return _error(cmd, f"--filter {args.filter}: {exc}", 2)
+    config, code = _zenoh_config(cmd, args)
+    if code is not None:
+        return code
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 2)
+    with session:
         client = StageClient(session, args.stage)
         try:
             client.wait_alive(args.wait)
@@ -96,27 +177,57 @@ def _cmd_measure(args: argparse.Namespace) -> int:
                 result = measure_spectra(client, design, args.timeout)
                 obj, sidecar = result.spectra, result.sidecar(args.stage)
         except StageError as exc:
-            print(f"stagehil measure: error: {exc}", file=sys.stderr)
-            return 1
+            return _error(cmd, exc, 1)
+        except ValueError as exc:  # the estimation refused the data (ill-conditioned, a gap, ...)
+            return _error(cmd, f"the measured data could not be evaluated: {exc}", 1)
+        except zenoh.ZError as exc:
+            return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 1)
         finally:
             client.close()
-    out = args.out
-    path = write_dataset(out.parent, out.stem, obj, sidecar)
+    try:
+        path = write_dataset(out.parent, out.stem, obj, json_safe(sidecar))
+    except OSError as exc:
+        return _error(cmd, f"--out {out}: could not write the dataset: {exc}", 1)
     print(f"{args.measure_command}: {result.stage_s:.1f} s stage time, {result.wall_s:.1f} s wall -> {path}")
     return 0
 
 
 def _cmd_measure_serve(args: argparse.Namespace) -> int:
+    """``stagehil measure serve``: 0 after SIGINT/SIGTERM, 2 bad input (stage id, --data, endpoint)."""
+    import zenoh
+
+    from services import bus
+    from services.design.cli import _writable
     from services.measure.service import serve
 
-    serve(
-        args.stage,
-        args.data,
-        mode=args.mode,
-        listen=tuple(args.listen),
-        connect=tuple(args.connect),
-        stop=_stop_on_signals(),
-    )
+    cmd = "measure serve"
+    try:
+        bus.stage_key(args.stage)
+    except ValueError as exc:
+        return _error(cmd, exc, 2)
+    try:
+        args.data.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return _error(cmd, f"--data {args.data}: {exc.strerror or exc}", 2)
+    problem = _writable(args.data / "dataset.npz")
+    if problem:
+        return _error(cmd, f"--data {args.data}: {problem}", 2)
+    _, code = _zenoh_config(cmd, args)
+    if code is not None:
+        return code
+    try:
+        serve(
+            args.stage,
+            args.data,
+            mode=args.mode,
+            listen=tuple(args.listen),
+            connect=tuple(args.connect),
+            stop=_stop_on_signals(),
+        )
+    except zenoh.ZError as exc:
+        return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 2)
+    except (ValueError, OSError) as exc:
+        return _error(cmd, exc, 2)
     return 0
 
 

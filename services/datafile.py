@@ -11,6 +11,7 @@ import csv
 import json
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 import scipy.io
@@ -60,6 +61,8 @@ def check_names(names: Sequence[str], source: str, key: str, *, axes_only: bool 
     if isinstance(names, str):
         raise DataError(f"{source}: '{key}' must be a list of names, got the string {names!r}")
     out = tuple(str(n).strip() for n in np.asarray(names, dtype=object).ravel())
+    if not out:
+        raise DataError(f"{source}: '{key}' is empty (at least one name is needed)")
     seen: dict[str, int] = {}
     for i, name in enumerate(out):
         if name in seen:
@@ -103,20 +106,95 @@ def suffix_of(path: Path) -> str:
 
 
 def read_arrays(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
-    """Read ``keys`` from a ``.npz`` or ``.mat`` file; raise naming the missing key."""
+    """Read ``keys`` from a ``.npz`` or ``.mat`` file; every failure is a DataError naming file and key."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
-    suffix = suffix_of(path)
-    if suffix == ".npz":
-        with np.load(path, allow_pickle=False) as data:
-            raw = {k: data[k] for k in data.files}
-    else:
-        raw = {k: v for k, v in scipy.io.loadmat(path, squeeze_me=True).items() if not k.startswith("__")}
-    missing = [k for k in keys if k not in raw]
+    if suffix_of(path) == ".npz":
+        return _read_npz(path, keys)
+    return _read_mat(path, keys)
+
+
+def _missing(path: Path, keys: Sequence[str], found: Sequence[str]) -> None:
+    missing = [k for k in keys if k not in found]
     if missing:
-        raise DataError(f"{path}: missing key {missing[0]!r} (found {sorted(raw)})")
-    return {k: raw[k] for k in keys}
+        raise DataError(f"{path}: missing key {missing[0]!r} (found {sorted(found)})")
+
+
+def _read_npz(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
+    # A damaged archive can fail in many ways (BadZipFile, zlib.error, EOFError, ValueError,
+    # NotImplementedError, OSError, ...), both when opening and when reading a member.
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic.startswith(b"\x93NUMPY"):
+        raise DataError(f"{path}: not a valid .npz file (it is a single .npy array, not named arrays)")
+    if not magic.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+        raise DataError(f"{path}: not a valid .npz file (not a zip archive)")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as exc:
+        raise DataError(f"{path}: not a valid .npz file ({_reason(exc)})") from None
+    with data:
+        _missing(path, keys, data.files)
+        out = {}
+        for k in keys:
+            try:
+                out[k] = data[k]
+            except Exception as exc:
+                if isinstance(exc, ValueError) and "allow_pickle" in str(exc):
+                    raise DataError(
+                        f"{path}: key {k!r} holds Python objects (save names as a string array, "
+                        f"numbers as a numeric array)"
+                    ) from None
+                raise DataError(
+                    f"{path}: key {k!r} cannot be read, the .npz file is damaged ({_reason(exc)})"
+                ) from None
+    return out
+
+
+def _read_mat(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
+    # scipy raises MatReadError, OSError, zlib.error, ValueError, TypeError, IndexError, ... on
+    # damaged or non-MAT files; MATLAB v7.3 (HDF5) files raise NotImplementedError.
+    try:
+        raw = scipy.io.loadmat(path, squeeze_me=True)
+    except Exception as exc:
+        if isinstance(exc, NotImplementedError) and "v7.3" in str(exc):
+            raise DataError(
+                f"{path}: MATLAB v7.3 (HDF5) .mat files are not supported; save with -v7 (or -v6)"
+            ) from None
+        raise DataError(f"{path}: not a valid .mat file ({_reason(exc)})") from None
+    raw = {k: v for k, v in raw.items() if not k.startswith("__")}
+    _missing(path, keys, list(raw))
+    return {k: np.asarray(raw[k]) for k in keys}
+
+
+def _reason(exc: Exception) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def mat_array(
+    values: np.ndarray, source: str, key: str, shape: tuple[int, int, int], dims: str
+) -> np.ndarray:
+    """Undo MATLAB's / ``squeeze_me``'s dropping of singleton dimensions of a (n_f, n_a, n_b) array.
+
+    ``shape`` is the expected ``(n_f, n_a, n_b)`` (from the frequency grid and the name lists) and
+    ``dims`` its names, e.g. ``"(n_f, n_y, n_u)"``. Arrays that are already 3-D are returned as they
+    are (``check_complex_array`` reports a wrong shape); a squeezed array must hold exactly
+    ``n_f * n_a * n_b`` numbers, else DataError names the file and the key.
+    """
+    arr = np.asarray(values)
+    if arr.ndim >= 3:
+        return arr
+    if not np.issubdtype(arr.dtype, np.number):
+        raise DataError(f"{source}: '{key}' must be numeric, got dtype {arr.dtype}")
+    n = int(np.prod(shape))
+    if arr.size != n:
+        raise DataError(
+            f"{source}: '{key}' has {arr.size} values (shape {arr.shape} as read); expected "
+            f"{dims} = {shape}, i.e. {n} values"
+        )
+    return arr.reshape(shape)
 
 
 def names_from_mat(value: np.ndarray) -> list[str]:
@@ -165,17 +243,22 @@ def write_csv(
 
 
 def read_csv(path: Path, sep: str) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], tuple[str, ...]]:
-    """Read the CSV written by ``write_csv``: returns (freq_hz, values (n_f, n_rows, n_cols), rows, cols)."""
+    """Read the CSV written by ``write_csv``: returns (freq_hz, values (n_f, n_rows, n_cols), rows, cols).
+
+    Errors name the file and, for the data, the 1-based line number (the header is line 1).
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
-    with open(path, newline="") as fh:
-        reader = csv.reader(fh)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise DataError(f"{path}: empty CSV file") from None
-        body = [row for row in reader if row]
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            lines = _csv_lines(path, fh)
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path}: not a UTF-8 text CSV file ({exc})") from None
+    if not lines:
+        raise DataError(f"{path}: empty CSV file")
+    header = [h.strip() for h in lines[0][1]]
+    body = lines[1:]
     if not header or header[0] != "freq_hz":
         raise DataError(f"{path}: first CSV column must be 'freq_hz', got {header[:1]}")
     if len(header) < 3 or (len(header) - 1) % 2:
@@ -198,14 +281,40 @@ def read_csv(path: Path, sep: str) -> tuple[np.ndarray, np.ndarray, tuple[str, .
     expected = [(r, c) for r in rows for c in cols]
     if pairs != expected:
         raise DataError(f"{path}: CSV channel columns must be row-major over {rows} x {cols}")
-    try:
-        table = np.array([[float(v) for v in row] for row in body], dtype=np.float64)
-    except ValueError as exc:
-        raise DataError(f"{path}: non-numeric CSV value ({exc})") from None
-    if table.ndim != 2 or table.shape[1] != len(header):
-        raise DataError(f"{path}: every CSV row must have {len(header)} values")
+    if not body:
+        raise DataError(f"{path}: no data rows (only the header line)")
+    table = np.empty((len(body), len(header)), dtype=np.float64)
+    for i, (line, cells) in enumerate(body):
+        if len(cells) != len(header):
+            raise DataError(
+                f"{path}: line {line} has {len(cells)} values, expected {len(header)} (one per header column)"
+            )
+        for j, cell in enumerate(cells):
+            try:
+                table[i, j] = float(cell)
+            except ValueError:
+                raise DataError(
+                    f"{path}: line {line}, column {j + 1} ({header[j]!r}): not a number: {cell!r}"
+                ) from None
+            if not np.isfinite(table[i, j]):
+                raise DataError(f"{path}: line {line}, column {j + 1} ({header[j]!r}): not finite: {cell!r}")
     values = (table[:, 1::2] + 1j * table[:, 2::2]).reshape(len(body), len(rows), len(cols))
     return table[:, 0], values, rows, cols
+
+
+def _csv_lines(path: Path, fh: TextIO) -> list[tuple[int, list[str]]]:
+    """Non-blank CSV records with the 1-based line number each starts on."""
+    reader = csv.reader(fh)
+    out: list[tuple[int, list[str]]] = []
+    start = 1
+    try:
+        for cells in reader:
+            if any(c.strip() for c in cells):
+                out.append((start, cells))
+            start = reader.line_num + 1
+    except csv.Error as exc:
+        raise DataError(f"{path}: line {reader.line_num}: malformed CSV ({exc})") from None
+    return out
 
 
 def write_json_atomic(path: Path, data: dict) -> None:

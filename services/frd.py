@@ -28,6 +28,7 @@ from services.datafile import (
     check_complex_array,
     check_frequency_grid,
     check_names,
+    mat_array,
     names_from_mat,
     read_arrays,
     read_csv,
@@ -143,12 +144,16 @@ class FRD:
         if suffix_of(path) == ".csv":
             freq, resp, outputs, inputs = read_csv(path, sep="/")
             return cls(freq, resp, outputs, inputs, source=str(path))
+        src = str(path)
         data = read_arrays(path, _KEYS)
-        outputs, inputs = names_from_mat(data["outputs"]), names_from_mat(data["inputs"])
-        response = np.asarray(data["response"])
-        if response.ndim < 3 and path.suffix.lower() == ".mat":  # MATLAB drops singleton dimensions
-            response = response.reshape(-1, len(outputs), len(inputs))
-        return cls(np.atleast_1d(data["freq_hz"]), response, outputs, inputs, source=str(path))
+        freq = check_frequency_grid(np.atleast_1d(data["freq_hz"]), src)
+        outputs = check_names(names_from_mat(data["outputs"]), src, "outputs")
+        inputs = check_names(names_from_mat(data["inputs"]), src, "inputs")
+        response = data["response"]
+        if path.suffix.lower() == ".mat":  # MATLAB drops singleton dimensions
+            shape = (freq.size, len(outputs), len(inputs))
+            response = mat_array(response, src, "response", shape, "(n_f, n_y, n_u)")
+        return cls(freq, response, outputs, inputs, source=src)
 
 
 def interpolate_response(

@@ -26,6 +26,7 @@ from services.datafile import (
     check_complex_array,
     check_frequency_grid,
     check_names,
+    mat_array,
     names_from_mat,
     read_arrays,
     read_csv,
@@ -121,18 +122,16 @@ class Spectra:
         if suffix_of(path) == ".csv":
             freq, values, outputs, regions = read_csv(path, sep="@")
             return cls(freq, values, outputs, regions, source=str(path))
+        src = str(path)
         data = read_arrays(path, _KEYS)
+        freq = check_frequency_grid(np.atleast_1d(data["freq_hz"]), src)
+        outputs = check_names(names_from_mat(data["outputs"]), src, "outputs")
+        regions = check_names(names_from_mat(data["regions"]), src, "regions", axes_only=False)
         values = data["spectra"]
-        if values.ndim < 3 and path.suffix.lower() == ".mat":  # MATLAB squeezes singleton dimensions
-            n_y, n_e = len(names_from_mat(data["outputs"])), len(names_from_mat(data["regions"]))
-            values = values.reshape(-1, n_y, n_e)
-        return cls(
-            np.atleast_1d(data["freq_hz"]),
-            values,
-            names_from_mat(data["outputs"]),
-            names_from_mat(data["regions"]),
-            source=str(path),
-        )
+        if path.suffix.lower() == ".mat":  # MATLAB squeezes singleton dimensions
+            shape = (freq.size, len(outputs), len(regions))
+            values = mat_array(values, src, "spectra", shape, "(n_f, n_y, n_e)")
+        return cls(freq, values, outputs, regions, source=src)
 
 
 def pair(frd: FRD, spectra: Spectra) -> np.ndarray:

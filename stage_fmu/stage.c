@@ -977,6 +977,30 @@ FMI2_Export fmi2Status fmi2DeSerializeFMUstate(fmi2Component comp, const fmi2Byt
 
 /* --- co-simulation ------------------------------------------------------------------------ */
 
+/* After a step: every state and output must be finite (an overflowing input, e.g. F = 1e308,
+   would otherwise be reported only by the next step). Logs the first offending value. */
+static int check_finite_step(Instance *c, double t0, double h)
+{
+    const ModelState *s = &c->s;
+    for (int i = 0; i < NX; ++i)
+        if (!isfinite(s->x[i])) {
+            LOG_ERR(c, "fmi2DoStep from t = %.17g (h = %g): state x[%d] = %g is not finite "
+                       "(inputs F/Fd too large?)", t0, h, i + 1, s->x[i]);
+            return -1;
+        }
+    for (int i = 0; i < NQ; ++i) {
+        const double v[3] = {R(c, VR_Y + i), R(c, VR_POS + i), R(c, VR_D + i)};
+        const char *name[3] = {"y", "pos", "d"};
+        for (int k = 0; k < 3; ++k)
+            if (!isfinite(v[k])) {
+                LOG_ERR(c, "fmi2DoStep from t = %.17g (h = %g): output %s[%d] = %g is not finite",
+                        t0, h, name[k], i + 1, v[k]);
+                return -1;
+            }
+    }
+    return 0;
+}
+
 FMI2_Export fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
                                   fmi2Real communicationStepSize, fmi2Boolean noSetFMUStatePriorToCurrentPoint)
 {
@@ -1031,6 +1055,10 @@ FMI2_Export fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicat
     s->time = s->t_base + (double)s->n_base * s->h_base;
     compute_disturbance(c);
     compute_outputs(c, 1);
+    if (check_finite_step(c, currentCommunicationPoint, h) != 0) {
+        s->phase = PHASE_ERROR;
+        return fmi2Error;
+    }
     return fmi2OK;
 }
 

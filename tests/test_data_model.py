@@ -232,3 +232,220 @@ def test_select_axes():
     np.testing.assert_array_equal(sub.response[:, 0, 1], frd.response[:, 2, 0])
     with pytest.raises(DataError, match="no axis 'y'"):
         frd.select(["y"])
+
+
+# --- damaged and mislabelled files: DataError naming the file and the key -------------------------
+
+
+def _frd_arrays(n_f: int = 5, axes=AX2) -> dict[str, np.ndarray]:
+    frd = _frd(n_f=n_f, axes=axes)
+    return {
+        "freq_hz": frd.freq_hz,
+        "response": np.array(frd.response),
+        "outputs": np.array(axes),
+        "inputs": np.array(axes),
+    }
+
+
+def test_truncated_npz(tmp_path):
+    good = tmp_path / "good.npz"
+    np.savez(good, **_frd_arrays())
+    path = tmp_path / "cut.npz"
+    path.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(DataError, match=r"cut\.npz: not a valid \.npz file \(BadZipFile"):
+        FRD.load(path)
+
+
+def test_damaged_npz_member_names_the_key(tmp_path):
+    path = tmp_path / "crc.npz"
+    np.savez(path, **_frd_arrays())
+    raw = bytearray(path.read_bytes())
+    start = raw.index(b"response.npy") + len(b"response.npy") + 200  # inside the member's data
+    raw[start : start + 16] = bytes(16)
+    path.write_bytes(bytes(raw))
+    with pytest.raises(
+        DataError, match=r"crc\.npz: key 'response' cannot be read, the \.npz file is damaged"
+    ):
+        FRD.load(path)
+
+
+def test_text_file_named_npz(tmp_path):
+    path = tmp_path / "notes.npz"
+    path.write_text("freq_hz,x/x:re,x/x:im\n1,2,3\n")
+    with pytest.raises(DataError, match=r"notes\.npz: not a valid \.npz file \(not a zip archive\)"):
+        FRD.load(path)
+    path.write_bytes(b"")
+    with pytest.raises(DataError, match=r"notes\.npz: not a valid \.npz file"):
+        Spectra.load(path)
+
+
+def test_npy_file_named_npz(tmp_path):
+    path = tmp_path / "single.npz"
+    with open(path, "wb") as fh:
+        np.save(fh, np.ones(3))
+    with pytest.raises(DataError, match=r"single\.npz: not a valid \.npz file \(it is a single \.npy array"):
+        FRD.load(path)
+
+
+def test_npz_with_object_arrays_names_the_key(tmp_path):
+    arrays = _frd_arrays()
+    arrays["outputs"] = np.array(AX2, dtype=object)
+    path = tmp_path / "obj.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(
+        DataError, match=r"obj\.npz: key 'outputs' holds Python objects \(save names as a string"
+    ):
+        FRD.load(path)
+
+
+def test_npz_unused_object_key_is_ignored(tmp_path):
+    arrays = _frd_arrays()
+    path = tmp_path / "extra.npz"
+    np.savez(path, notes=np.array([{"a": 1}], dtype=object), **arrays)
+    assert FRD.load(path).outputs == AX2
+
+
+@pytest.mark.parametrize(
+    "content", [b"", b"hello world\n", b"MATLAB 5.0 MAT-file" + bytes(200)], ids=["empty", "text", "header"]
+)
+def test_not_a_mat_file(tmp_path, content):
+    path = tmp_path / "fake.mat"
+    path.write_bytes(content)
+    with pytest.raises(DataError, match=r"fake\.mat: not a valid \.mat file"):
+        FRD.load(path)
+    with pytest.raises(DataError, match=r"fake\.mat: not a valid \.mat file"):
+        Spectra.load(path)
+
+
+def test_matlab_v73_file_is_refused_with_advice(tmp_path):
+    path = tmp_path / "h5.mat"
+    header = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, HDF5 schema 1.00 .".ljust(116, b" ")
+    path.write_bytes(header + bytes(8) + b"\x00\x02IM" + bytes(400))  # version 0x0200 = HDF5
+    with pytest.raises(
+        DataError, match=r"h5\.mat: MATLAB v7\.3 \(HDF5\) \.mat files are not supported; save with -v7"
+    ):
+        FRD.load(path)
+
+
+def test_truncated_mat(tmp_path):
+    good = tmp_path / "good.mat"
+    _frd().save(good)
+    path = tmp_path / "cut.mat"
+    path.write_bytes(good.read_bytes()[:-40])
+    with pytest.raises(DataError, match=r"cut\.mat: not a valid \.mat file"):
+        FRD.load(path)
+
+
+def test_mat_missing_key(tmp_path):
+    path = tmp_path / "m.mat"
+    scipy.io.savemat(path, {"freq_hz": np.ones(3)})
+    with pytest.raises(DataError, match=r"m\.mat: missing key 'response'"):
+        FRD.load(path)
+
+
+def _savemat(path, arrays: dict) -> None:
+    """Save as MATLAB would: names as cell arrays of char."""
+    scipy.io.savemat(
+        path,
+        {k: np.array(v, dtype=object) if np.asarray(v).dtype.kind == "U" else v for k, v in arrays.items()},
+    )
+
+
+def test_squeezed_mat_response_of_wrong_size(tmp_path):
+    arrays = _frd_arrays(n_f=5)
+    arrays["response"] = np.ones(7, dtype=complex)  # squeezed to 1-D, and 7 != 5 * 2 * 2
+    _savemat(tmp_path / "g.mat", arrays)
+    with pytest.raises(
+        DataError, match=r"g\.mat: 'response' has 7 values .* expected \(n_f, n_y, n_u\) = \(5, 2, 2\)"
+    ):
+        FRD.load(tmp_path / "g.mat")
+
+
+def test_squeezed_mat_spectra_of_wrong_size(tmp_path):
+    arrays = {
+        "freq_hz": np.linspace(1, 20, 4),
+        "spectra": np.ones((4, 5), dtype=complex),  # 2-D, 20 values != 4 * 2 * 3
+        "outputs": np.array(AX2),
+        "regions": np.array(["r0", "r1", "r2"]),
+    }
+    _savemat(tmp_path / "s.mat", arrays)
+    with pytest.raises(
+        DataError, match=r"s\.mat: 'spectra' has 20 values .* expected \(n_f, n_y, n_e\) = \(4, 2, 3\)"
+    ):
+        Spectra.load(tmp_path / "s.mat")
+
+
+def test_mat_response_not_numeric(tmp_path):
+    arrays = _frd_arrays(axes=("z",))
+    arrays["response"] = np.array(["abc"])
+    _savemat(tmp_path / "t.mat", arrays)
+    with pytest.raises(DataError, match=r"t\.mat: 'response' must be numeric"):
+        FRD.load(tmp_path / "t.mat")
+
+
+def test_single_output_single_region_spectra_mat_round_trip(tmp_path):
+    s = _spectra(n_e=1, outputs=("z",))
+    s.save(tmp_path / "s1.mat")
+    assert Spectra.load(tmp_path / "s1.mat") == s
+
+
+def test_empty_name_list(tmp_path):
+    f = np.linspace(1, 2, 5)
+    with pytest.raises(DataError, match=r"e\.npz: 'regions' is empty"):
+        Spectra(f, np.ones((5, 2, 0)), AX2, (), source="e.npz")
+
+
+# --- CSV: row-level errors name the line (1-based, header = line 1) -------------------------------
+
+_CSV_HEADER = "freq_hz,z/z:re,z/z:im\n"
+
+
+def test_csv_ragged_row_names_the_line(tmp_path):
+    path = tmp_path / "r.csv"
+    path.write_text(_CSV_HEADER + "1,2,3\n2,3\n3,4,5\n")
+    with pytest.raises(DataError, match=r"r\.csv: line 3 has 2 values, expected 3"):
+        FRD.load(path)
+    path.write_text(_CSV_HEADER + "1,2,3\n\n2,3,4,5\n")  # the blank line still counts
+    with pytest.raises(DataError, match=r"r\.csv: line 4 has 4 values, expected 3"):
+        FRD.load(path)
+
+
+def test_csv_non_numeric_value_names_line_and_column(tmp_path):
+    path = tmp_path / "n.csv"
+    path.write_text(_CSV_HEADER + "1,2,3\n2,abc,4\n")
+    with pytest.raises(DataError, match=r"n\.csv: line 3, column 2 \('z/z:re'\): not a number: 'abc'"):
+        FRD.load(path)
+
+
+def test_csv_non_finite_value_names_line_and_column(tmp_path):
+    path = tmp_path / "i.csv"
+    path.write_text("freq_hz,z@r0:re,z@r0:im\n1,2,3\n2,3,nan\n")
+    with pytest.raises(DataError, match=r"i\.csv: line 3, column 3 \('z@r0:im'\): not finite: 'nan'"):
+        Spectra.load(path)
+
+
+def test_csv_header_only(tmp_path):
+    path = tmp_path / "h.csv"
+    path.write_text(_CSV_HEADER)
+    with pytest.raises(DataError, match=r"h\.csv: no data rows"):
+        FRD.load(path)
+    path.write_text("")
+    with pytest.raises(DataError, match=r"h\.csv: empty CSV file"):
+        FRD.load(path)
+
+
+def test_csv_not_text(tmp_path):
+    path = tmp_path / "b.csv"
+    path.write_bytes(b"\xff\xfe\x00\x81binary")
+    with pytest.raises(DataError, match=r"b\.csv: not a UTF-8 text CSV file"):
+        FRD.load(path)
+    path.write_bytes(b"freq_hz,z/z:re,z/z:im\n1,2\x00,3\n")
+    with pytest.raises(DataError, match=r"b\.csv: line 2"):
+        FRD.load(path)
+
+
+def test_csv_with_byte_order_mark_loads(tmp_path):
+    path = tmp_path / "bom.csv"
+    path.write_text("\ufeff" + _CSV_HEADER + "1,2,3\n2,3,4\n", encoding="utf-8")
+    frd = FRD.load(path)
+    np.testing.assert_array_equal(frd.response[:, 0, 0], [2 + 3j, 3 + 4j])

@@ -286,6 +286,32 @@ def test_setting_rules(stage_fmu, tmp_path):
         assert not sim.messages or all(status == FMI2_ERROR for status, _, _ in sim.messages)
 
 
+@pytest.mark.parametrize("name", ["Fd[1]", "F[4]"])
+def test_overflowing_step_is_an_error_at_once(stage_fmu, tmp_path, name):
+    """A finite but huge input makes the state overflow: that very step fails (fmi2Error, a logged
+    message naming the step time) and the instance is in the error phase: no further steps."""
+    h = 1e-4
+    with StageSim(stage_fmu, tmp_path) as sim:
+        assert sim.initialize() == FMI2_OK
+        sim.run(h, 5)
+        t = sim.time
+        assert sim.set_real({name: 1e308}) == FMI2_OK  # finite: accepted as an input
+        before = len(sim.messages)
+        assert sim.dll.fmi2DoStep(sim.c, t, h, 1) == FMI2_ERROR
+        errors = [m for status, _, m in sim.messages[before:] if status == FMI2_ERROR]
+        assert errors and "not finite" in errors[0] and f"t = {t:.17g}" in errors[0], sim.messages
+        assert sim.set_real({name: 0.0}) == FMI2_ERROR  # error phase: nothing settable
+        for _ in range(2):  # further steps are refused cleanly, whatever the time
+            assert sim.dll.fmi2DoStep(sim.c, t + h, h, 1) == FMI2_ERROR
+        assert sim.dll.fmi2Terminate(sim.c) == FMI2_OK
+        assert sim.dll.fmi2Reset(sim.c) == FMI2_OK  # recoverable: back to defaults
+        sim.fmu.setupExperiment(startTime=0.0)
+        sim.fmu.enterInitializationMode()
+        assert sim.initialize() == FMI2_OK
+        sim.time = 0.0
+        assert np.all(np.isfinite(sim.run(h, 3)["y"]))
+
+
 def test_get_set_and_serialize_fmu_state(stage_fmu, tmp_path):
     with StageSim(stage_fmu, tmp_path, real={"vel0[1]": 0.5, "pos0[1]": -0.5}) as sim:
         assert sim.initialize() == FMI2_OK

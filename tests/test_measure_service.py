@@ -5,8 +5,10 @@ loop (measure -> design -> install -> scan) lowering the measured normalized Fro
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -18,6 +20,9 @@ from services.design.config import AxisConfig, DesignConfig
 from services.design.engine import design
 from services.design.metrics import fro_integral, scaling
 from services.frd import FRD
+from services.measure import service as measure_service
+from services.measure.client import StageError
+from services.measure.service import Job, MeasureService, json_safe
 from services.spectra import Spectra
 from services.stage.controller import design_controller
 from services.stage.model import load_stage_params, sampled_open_loop
@@ -58,19 +63,25 @@ def rig(tmp_path_factory):
                 stop_service(proc)
 
 
+def _wait_job(session, job_id: str, timeout: float = 400.0, stage: str = STAGE) -> dict:
+    """Wait until job ``job_id`` has finished (done, failed or cancelled); returns its status entry."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        jobs = {j["job"]: j for j in query(session, bus.measure_key(stage, "cmd/status"))["jobs"]}
+        job = jobs[job_id]
+        if job["state"] in ("done", "failed", "cancelled"):
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} not finished within {timeout} s")
+
+
 def _job(session, kind: str, payload: dict | None = None, timeout: float = 400.0) -> dict:
     """Submit a measurement job and wait until it is done; returns its status entry."""
     reply = query(session, bus.measure_key(STAGE, f"cmd/{kind}"), payload or {})
     assert reply["ok"], reply
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        jobs = {j["job"]: j for j in query(session, bus.measure_key(STAGE, "cmd/status"))["jobs"]}
-        job = jobs[reply["job"]]
-        if job["state"] in ("done", "failed"):
-            assert job["state"] == "done", job
-            return job
-        time.sleep(0.5)
-    raise AssertionError(f"job {reply['job']} not done within {timeout} s")
+    job = _wait_job(session, reply["job"], timeout)
+    assert job["state"] == "done", job
+    return job
 
 
 @pytest.fixture(scope="module")
@@ -198,3 +209,181 @@ def test_measure_cli_against_the_running_stage(rig, tmp_path):
         timeout=120,
     )
     assert res.returncode == 1 and "stage nobody is not alive" in res.stderr
+
+
+# --- bad requests to the measurement service ---------------------------------------------------
+
+
+def _refused(session, kind: str, payload: dict, *fragments: str) -> str:
+    reply = query(session, bus.measure_key(STAGE, f"cmd/{kind}"), payload)
+    assert reply["ok"] is False, reply
+    for fragment in fragments:
+        assert fragment in reply["error"], reply
+    return reply["error"]
+
+
+def test_existing_or_pending_dataset_names_are_refused(rig, measured):
+    session, root, _ = rig
+    before = (root / "data" / "frd.npz").stat().st_mtime_ns
+    _refused(session, "frd", {"name": "frd"}, "frd: ", "'frd' exists", "not overwritten")
+    assert (root / "data" / "frd.npz").stat().st_mtime_ns == before
+    first = query(session, bus.measure_key(STAGE, "cmd/spectra"), {"name": "twice"})
+    assert first["ok"], first
+    _refused(session, "spectra", {"name": "twice"}, "'twice' is taken by job " + first["job"])
+    _refused(session, "frd", {"name": "twice"}, "is taken")  # whatever the kind
+    assert _wait_job(session, first["job"])["state"] == "done"
+    _refused(session, "spectra", {"name": "twice"}, "exists")  # ... and now the file is there
+
+
+@pytest.mark.parametrize(
+    ("kind", "payload", "fragment"),
+    [
+        ("spectra", {"design": [1, 2]}, "design must be a JSON object"),
+        ("spectra", {"design": "result.json"}, "design must be a JSON object"),
+        ("spectra", {"design": {"format": "stagehil.filterbank/1"}}, "expected 'stagehil.design/1'"),
+        ("frd", {"design": {"format": "stagehil.design/1"}}, "no design"),
+        ("spectra", {"name": "../escape"}, "invalid dataset name"),
+        ("spectra", {"name": ".hidden"}, "invalid dataset name"),
+        ("frd", {"name": ""}, "invalid dataset name"),
+        ("frd", {"name": 7}, "must be a string"),
+    ],
+)
+def test_bad_requests_are_refused_at_submit(rig, kind, payload, fragment):
+    session, _, _ = rig
+    jobs = len(query(session, bus.measure_key(STAGE, "cmd/status"))["jobs"])
+    _refused(session, kind, payload, f"{kind}: ", fragment)
+    assert len(query(session, bus.measure_key(STAGE, "cmd/status"))["jobs"]) == jobs  # nothing queued
+
+
+def test_design_with_invalid_filters_fails_the_job_with_a_clear_error(rig):
+    session, root, _ = rig
+    bad = {
+        "format": "stagehil.design/1",
+        "stability": {"optimized": {"verdict": "stable"}},
+        "filters": {"optimized": {"format": "nope"}},
+    }
+    reply = query(session, bus.measure_key(STAGE, "cmd/spectra"), {"name": "badfilter", "design": bad})
+    assert reply["ok"], reply
+    job = _wait_job(session, reply["job"], timeout=60)
+    assert job["state"] == "failed", job
+    assert "refused filter" in job["error"] and "stagehil.filterbank/1" in job["error"], job
+    assert not (root / "data" / "badfilter.npz").exists()
+    assert query(session, bus.measure_key(STAGE, "cmd/status"))["ok"]  # the service lives on
+
+
+# --- the service in-process (no stage): replies on unexpected failures, close(), valid JSON -----
+
+
+def _strict_json(payload: bytes) -> dict:
+    def refuse(token):
+        raise AssertionError(f"invalid JSON token {token}")
+
+    return json.loads(payload.decode(), parse_constant=refuse)
+
+
+@pytest.fixture
+def local(tmp_path):
+    """A measurement service for an absent stage ``u1`` on an isolated session (no endpoints)."""
+    import zenoh
+
+    session = zenoh.open(bus.zenoh_config("peer"))
+    service = MeasureService(session, "u1", tmp_path / "data")
+    try:
+        yield session, service
+    finally:
+        service.close()
+        session.close()
+
+
+def _local_query(session, command: str, payload: dict | None = None) -> dict:
+    replies = [
+        r.ok.payload.to_bytes()
+        for r in session.get(
+            bus.measure_key("u1", f"cmd/{command}"), payload=bus.encode_json(payload or {}), timeout=5
+        )
+        if r.ok is not None
+    ]
+    assert len(replies) == 1, replies
+    return _strict_json(replies[0])
+
+
+def test_unexpected_exception_still_gets_a_reply(local, caplog):
+    session, service = local
+
+    def broken(kind, request):
+        raise RuntimeError("disk on fire")
+
+    service._submit = broken
+    t0 = time.monotonic()
+    reply = _local_query(session, "frd", {})
+    assert time.monotonic() - t0 < 2.0
+    assert reply == {"ok": False, "error": "frd: internal error: RuntimeError('disk on fire')"}
+    assert any("frd request failed" in r.getMessage() and r.exc_info for r in caplog.records)
+    del service._submit  # the real one again
+    reply = _local_query(session, "spectra", {"design": {"format": "x"}})  # a plain refusal, too
+    assert reply["ok"] is False and "stagehil.design/1" in reply["error"]
+
+
+def test_status_with_non_finite_numbers_is_valid_json(local):
+    session, service = local
+    with service._lock:
+        service._all["frd-99"] = Job("frd-99", "frd", "n", state="done", summary={"wall_s": math.nan})
+    jobs = _local_query(session, "status")["jobs"]
+    assert jobs[0]["wall_s"] is None
+    assert json_safe({"a": [np.float64(np.inf), np.arange(2), np.int64(3), (1.5, -math.inf)]}) == {
+        "a": [None, [0, 1], 3, [1.5, None]]
+    }
+
+
+def test_close_cancels_queued_jobs_without_waiting_for_them(local, monkeypatch):
+    session, service = local
+    release, entered = threading.Event(), threading.Event()
+
+    def blocked_measurement(*args, **kwargs):
+        entered.set()
+        release.wait(30)
+        raise StageError("stage u1 went away")
+
+    monkeypatch.setattr(measure_service, "measure_frd", blocked_measurement)
+    running = _local_query(session, "frd", {"name": "a"})
+    assert entered.wait(5)
+    queued = [_local_query(session, "frd", {"name": n}) for n in ("b", "c")]
+    assert all(q["ok"] and q["state"] == "queued" for q in queued), queued
+    threading.Timer(0.3, release.set).start()
+    t0 = time.monotonic()
+    service.close()
+    assert time.monotonic() - t0 < 2.0  # the queued jobs were not run
+    assert not service._worker.is_alive()
+    states = {j["name"]: (j["state"], j["error"]) for j in service._status()["jobs"]}
+    assert states["a"] == ("failed", "stage u1 went away"), states
+    assert states["b"][0] == states["c"][0] == "cancelled", states
+    assert running["ok"]
+    with pytest.raises(ValueError, match="stopping"):
+        service._submit("frd", {"name": "d"})
+
+
+def test_measure_cli_checks_its_output_before_measuring(rig, tmp_path):
+    session, _, p_stage = rig
+    history = len(query(session, bus.stage_cmd_key(STAGE, "status"))["history"])
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "measure",
+            "frd",
+            "--stage",
+            STAGE,
+            "--connect",
+            f"tcp/127.0.0.1:{p_stage}",
+            "--out",
+            str(tmp_path / "missing" / "frd.npz"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.startswith("stagehil measure frd: error: ") and "does not exist" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert len(query(session, bus.stage_cmd_key(STAGE, "status"))["history"]) == history  # nothing run

@@ -112,6 +112,7 @@ class DesignProblem:
 
     @property
     def n_rho(self) -> int:
+        """Number of decision variables ``p`` (two per resonance)."""
         return self.scale.size
 
     # --- true functions of rho -----------------------------------------------------------------
@@ -255,16 +256,21 @@ def _rows(name: str, coef: np.ndarray, b: np.ndarray, n: int, sl: slice, margin:
 
 @dataclass(frozen=True)
 class Iterate:
+    """One accepted CCP iterate: index, true objective, wall time of the step (s), the working-set
+    rows near activity at its solution (carried into the next step), and a note (restart, backtrack)."""
+
     k: int
     gamma: float
     step_s: float
-    rows: int  # working-set rows of the final solve
+    rows: int
     note: str = ""
 
 
 @dataclass
 class CCPResult:
-    rho: np.ndarray  # the best feasible iterate (unscaled), (p,)
+    """Outcome of :func:`run_ccp`; ``rho`` (p,) unscaled, the last accepted (or fallback) iterate."""
+
+    rho: np.ndarray
     iterations: list[Iterate]
     status: str  # "converged" | "max_iterations" | "failed"
     message: str

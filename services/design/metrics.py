@@ -97,6 +97,7 @@ class Evaluation:
     rms: dict[str, float]  # per axis, over all regions (units of the spectra)
 
     def to_dict(self) -> dict:
+        """JSON-ready: ``{"fro_integral", "fro_max", "rms": {axis: value}}``."""
         return {"fro_integral": self.fro_integral, "fro_max": self.fro_max, "rms": dict(self.rms)}
 
 

@@ -11,17 +11,27 @@ Queryables ``stagehil/measure/<stage>/cmd/<name>`` (JSON in, JSON out):
 Each dataset is written to ``<data_dir>/<name>.npz`` + ``.json`` sidecar and announced on
 ``stagehil/measure/<stage>/datasets`` as ``{"job", "kind", "name", "path"}``. A failed job (lost
 batches, a refused command) is reported in ``status`` with its reason; nothing partial is written.
+
+A request is refused at once (``{"ok": false, "error": ...}``) for a ``name`` that is not a plain
+file name (a non-empty string without ``/`` or ``\\``, not starting with ``.``), a name already
+taken (``<name>.npz`` exists, or a queued or running job has it: nothing is overwritten), or a
+``design`` that is not a JSON object of format ``stagehil.design/1``. Every request gets a reply,
+also when the service fails unexpectedly (the traceback goes to its log). Non-finite numbers are
+sent and written as JSON ``null``.
 """
 
 from __future__ import annotations
 
 import itertools
 import logging
+import math
 import queue
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from services import bus
 from services.measure.campaign import measure_frd, measure_spectra, write_dataset
@@ -30,6 +40,46 @@ from services.measure.excitation import default_frd_experiments
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
+DESIGN_FORMAT = "stagehil.design/1"
+ACTIVE = ("queued", "running")
+
+
+def json_safe(obj: object) -> object:
+    """``obj`` with non-finite floats replaced by None and numpy scalars/arrays made plain, so that
+    ``json.dumps`` writes valid JSON (it would write ``NaN``/``Infinity`` otherwise)."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def check_name(name: object) -> str:
+    """A dataset name from a request: a plain file name; raises ValueError otherwise."""
+    if not isinstance(name, str):
+        raise ValueError(f"dataset name must be a string, got {type(name).__name__}")
+    if not name or "/" in name or "\\" in name or "\0" in name or name.startswith("."):
+        raise ValueError(f"invalid dataset name {name!r}: no '/', '\\' or leading '.'")
+    return name
+
+
+def check_design(design: object) -> dict | None:
+    """The ``design`` of a request: absent (None) or a ``stagehil.design/1`` object."""
+    if design is None:
+        return None
+    if not isinstance(design, dict):
+        raise ValueError(f"design must be a JSON object ({DESIGN_FORMAT}), got {type(design).__name__}")
+    if design.get("format") != DESIGN_FORMAT:
+        raise ValueError(f"design format is {design.get('format')!r}, expected {DESIGN_FORMAT!r}")
+    return design
 
 
 @dataclass
@@ -38,7 +88,7 @@ class Job:
     kind: str
     name: str
     design: dict | None = None
-    state: str = "queued"  # queued | running | done | failed
+    state: str = "queued"  # queued | running | done | failed | cancelled
     path: str | None = None
     error: str | None = None
     summary: dict = field(default_factory=dict)
@@ -68,7 +118,8 @@ class MeasureService:
         self.client = StageClient(session, stage_id)
         self._jobs: queue.Queue = queue.Queue()
         self._all: dict[str, Job] = {}
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # guards _all, every Job's fields and _stopping
+        self._stopping = False
         self._counter = itertools.count(1)
         self._notices = session.declare_publisher(bus.measure_key(stage_id, "datasets"))
         self._queryables = [
@@ -80,6 +131,14 @@ class MeasureService:
         self._token = session.liveliness().declare_token(bus.measure_key(stage_id))
 
     def close(self) -> None:
+        """Stop: queued jobs are cancelled at once (a running one is not waited for beyond 2 s)."""
+        with self._lock:
+            if self._stopping:
+                return  # closed already
+            self._stopping = True
+            for job in self._all.values():
+                if job.state == "queued":
+                    job.state, job.error = "cancelled", "the measurement service stopped"
         self._jobs.put(None)
         self._worker.join(2.0)
         self._token.undeclare()
@@ -97,20 +156,44 @@ class MeasureService:
                 reply = self._status() if command == "status" else self._submit(command, request)
             except ValueError as exc:
                 reply = {"ok": False, "error": f"{command}: {exc}"}
-            query.reply(query.key_expr, bus.encode_json(reply))
+            except Exception as exc:  # every query gets an answer: the caller must not wait in vain
+                log.exception("%s request failed", command)
+                reply = {"ok": False, "error": f"{command}: internal error: {exc!r}"}
+            try:
+                payload = bus.encode_json(json_safe(reply))
+            except Exception as exc:
+                log.exception("%s reply not encodable", command)
+                payload = bus.encode_json({"ok": False, "error": f"{command}: internal error: {exc!r}"})
+            try:
+                query.reply(query.key_expr, payload)
+            finally:
+                query.drop()  # end the query now (a logged traceback may keep a reference to it)
 
         return handle
 
     def _submit(self, kind: str, request: dict) -> dict:
+        design = check_design(request.get("design"))
+        if kind == "frd" and design is not None:
+            raise ValueError("the FRD is measured without filters (G excludes F): no design")
         n = next(self._counter)
-        name = str(request.get("name") or f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
-        if "/" in name or name.startswith("."):
-            raise ValueError(f"invalid dataset name {name!r}")
-        job = Job(f"{kind}-{n}", kind, name, design=request.get("design"))
+        name = request.get("name")
+        name = check_name(name if name is not None else f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
+        job = Job(f"{kind}-{n}", kind, name, design=design)
         with self._lock:
+            if self._stopping:
+                raise ValueError("the measurement service is stopping")
+            taken = [j.id for j in self._all.values() if j.name == name and j.state in ACTIVE]
+            if taken:
+                raise ValueError(
+                    f"dataset name {name!r} is taken by job {taken[0]} ({self._all[taken[0]].state})"
+                )
+            if (self.data_dir / f"{name}.npz").exists():
+                raise ValueError(
+                    f"dataset {name!r} exists in {self.data_dir}; not overwritten, choose another name"
+                )
             self._all[job.id] = job
-        self._jobs.put(job)
-        return {"ok": True, **job.to_dict()}
+            self._jobs.put(job)
+            return {"ok": True, **job.to_dict()}
 
     def _status(self) -> dict:
         with self._lock:
@@ -126,27 +209,30 @@ class MeasureService:
             job = self._jobs.get()
             if job is None:
                 return
-            job.state = "running"
+            with self._lock:
+                if self._stopping or job.state != "queued":
+                    if job.state == "queued":
+                        job.state, job.error = "cancelled", "the measurement service stopped"
+                    continue
+                job.state = "running"
             try:
                 if job.kind == "frd":
                     result = measure_frd(self.client, default_frd_experiments(), self.timeout_s)
-                    path = write_dataset(
-                        self.data_dir, job.name, result.estimate.frd, result.sidecar(self.stage_id)
-                    )
-                    job.summary = {"stage_s": result.stage_s, "wall_s": result.wall_s}
+                    data = result.estimate.frd
                 else:
                     result = measure_spectra(self.client, job.design, self.timeout_s)
-                    path = write_dataset(
-                        self.data_dir, job.name, result.spectra, result.sidecar(self.stage_id)
-                    )
-                    job.summary = {"stage_s": result.stage_s, "wall_s": result.wall_s}
-                job.path, job.state = str(path), "done"
+                    data = result.spectra
+                path = write_dataset(self.data_dir, job.name, data, json_safe(result.sidecar(self.stage_id)))
+                with self._lock:
+                    job.summary = json_safe({"stage_s": result.stage_s, "wall_s": result.wall_s})
+                    job.path, job.state = str(path), "done"
                 self._notices.put(
                     bus.encode_json({"job": job.id, "kind": job.kind, "name": job.name, "path": job.path})
                 )
             except Exception as exc:  # a failed measurement must not stop the service
                 log.exception("job %s failed", job.id)
-                job.state, job.error = "failed", str(exc)
+                with self._lock:
+                    job.state, job.error = "failed", str(exc) or repr(exc)
 
 
 def serve(
