@@ -4,6 +4,7 @@ Key expressions (``<id>`` is a stage id, e.g. ``s1``):
 
 - ``stagehil/stage/<id>``                liveliness token while the stage service runs
 - ``stagehil/stage/<id>/signals``        signal batches (see below)
+- ``stagehil/stage/<id>/experiments``    one end-of-experiment record per experiment (see below)
 - ``stagehil/stage/<id>/cmd/<name>``     queryables: ``scan``, ``excite``, ``filter``, ``status``
 - ``stagehil/measure/<id>``              liveliness token while its measurement service runs
 - ``stagehil/measure/<id>/datasets``     notices of datasets written by the measurement service
@@ -20,6 +21,15 @@ loop G, after the excitation is added), ``excitation.<axis>``, ``region`` (0 = n
 ``phase`` (see ``PHASES``), with axes in ``services.axes.AXES`` order. Decode with
 ``np.frombuffer(payload, "<f8").reshape(rows, len(columns))``.
 
+End-of-experiment record (``stagehil.experiment/1``), published once after every experiment
+(done, stopped or failed), after the experiment's last batch and through the same FIFO, never
+dropped: UTF-8 JSON ``{"format": "stagehil.experiment/1", "stage": id, "experiment": str,
+"state": "done" | "stopped" | "failed", "error": str | null, "samples": n, "batches": k,
+"filter": <the stagehil.filterbank/1 installed during the run> | null}``; ``samples`` and
+``batches`` count what the stage produced (published or dropped), ``error`` says why an
+experiment stopped or failed. A client waits for this record, not for the batch flagged ``last``
+(which a stopped or failed experiment never sends, and a slow network may drop).
+
 Commands take and return UTF-8 JSON: the reply is ``{"ok": true, ...}`` or ``{"ok": false,
 "error": "..."}``.
 """
@@ -35,6 +45,8 @@ import numpy as np
 from services.axes import AXES
 
 SIGNALS_FORMAT = "stagehil.signals/1"
+EXPERIMENT_FORMAT = "stagehil.experiment/1"
+EXPERIMENT_STATES = ("done", "stopped", "failed")
 PHASES = ("idle", "accelerate", "constant", "decelerate", "step", "excite")
 SIGNAL_GROUPS = ("reference", "error", "plant_input", "excitation")
 COLUMNS: tuple[str, ...] = (
@@ -53,6 +65,11 @@ def stage_key(stage_id: str) -> str:
 
 def signals_key(stage_id: str) -> str:
     return f"{stage_key(stage_id)}/signals"
+
+
+def experiments_key(stage_id: str) -> str:
+    """The end-of-experiment records of a stage (``stagehil.experiment/1``)."""
+    return f"{stage_key(stage_id)}/experiments"
 
 
 def stage_cmd_key(stage_id: str, command: str) -> str:
@@ -138,27 +155,97 @@ def encode_signals(batch: SignalBatch) -> tuple[bytes, bytes]:
 
 
 def decode_signals(payload: bytes, attachment: bytes) -> SignalBatch:
-    """Inverse of :func:`encode_signals`; raises ValueError on a malformed message."""
+    """Inverse of :func:`encode_signals`; raises ValueError (only) on a malformed message."""
     try:
         meta = json.loads(bytes(attachment).decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (TypeError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"signal batch attachment is not JSON: {exc}") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"signal batch attachment must be a JSON object, got {type(meta).__name__}")
     if meta.get("format") != SIGNALS_FORMAT:
         raise ValueError(f"signal batch format {meta.get('format')!r}, expected {SIGNALS_FORMAT!r}")
-    cols = meta["columns"]
-    raw = np.frombuffer(bytes(payload), dtype="<f8")
-    if raw.size != meta["rows"] * len(cols):
-        raise ValueError(f"signal batch payload has {raw.size} values, expected {meta['rows']} x {len(cols)}")
+    missing = [k for k in ("stage", "seq", "experiment", "rows", "columns") if k not in meta]
+    if missing:
+        raise ValueError(f"signal batch attachment lacks {missing}")
+    cols, rows = meta["columns"], meta["rows"]
+    if not isinstance(cols, list) or not all(isinstance(c, str) for c in cols):
+        raise ValueError("signal batch 'columns' must be a list of strings")
+    for key in ("rows", "seq"):
+        if not _is_count(meta[key]):
+            raise ValueError(f"signal batch {key!r} must be an integer >= 0, got {meta[key]!r}")
+    dropped = meta.get("dropped", 0)
+    if not _is_count(dropped):
+        raise ValueError(f"signal batch 'dropped' must be an integer >= 0, got {dropped!r}")
+    last = meta.get("last", False)
+    if not isinstance(last, bool):
+        raise ValueError(f"signal batch 'last' must be true or false, got {last!r}")
+    for key in ("stage", "experiment"):
+        if not isinstance(meta[key], str):
+            raise ValueError(f"signal batch {key!r} must be a string, got {meta[key]!r}")
+    try:
+        buf = bytes(payload)
+    except TypeError as exc:
+        raise ValueError(f"signal batch payload is not bytes: {exc}") from None
+    if len(buf) % 8:
+        raise ValueError(f"signal batch payload has {len(buf)} bytes, not a whole number of float64")
+    raw = np.frombuffer(buf, dtype="<f8")
+    if raw.size != rows * len(cols):
+        raise ValueError(f"signal batch payload has {raw.size} values, expected {rows} x {len(cols)}")
     if tuple(cols) != COLUMNS:
         raise ValueError("signal batch columns differ from this version's COLUMNS")
     return SignalBatch(
-        meta["stage"],
-        int(meta["seq"]),
-        meta["experiment"],
-        raw.reshape(meta["rows"], len(cols)),
-        int(meta.get("dropped", 0)),
-        bool(meta.get("last", False)),
+        meta["stage"], meta["seq"], meta["experiment"], raw.reshape(rows, len(cols)), dropped, last
     )
+
+
+def _is_count(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def experiment_record(
+    stage: str,
+    experiment: str,
+    state: str,
+    *,
+    error: str | None,
+    samples: int,
+    batches: int,
+    filter: dict | None,
+) -> dict:
+    """An end-of-experiment record (``stagehil.experiment/1``, see the module docstring)."""
+    if state not in EXPERIMENT_STATES:
+        raise ValueError(f"experiment state must be one of {EXPERIMENT_STATES}, got {state!r}")
+    return {
+        "format": EXPERIMENT_FORMAT,
+        "stage": stage,
+        "experiment": experiment,
+        "state": state,
+        "error": error,
+        "samples": int(samples),
+        "batches": int(batches),
+        "filter": filter,
+    }
+
+
+def decode_experiment_record(payload: bytes) -> dict:
+    """Parse and check an end-of-experiment record; raises ValueError on a malformed one."""
+    rec = decode_json(payload, "experiment record")
+    if rec.get("format") != EXPERIMENT_FORMAT:
+        raise ValueError(f"experiment record format {rec.get('format')!r}, expected {EXPERIMENT_FORMAT!r}")
+    if not isinstance(rec.get("experiment"), str):
+        raise ValueError(f"experiment record 'experiment' must be a string, got {rec.get('experiment')!r}")
+    if rec.get("state") not in EXPERIMENT_STATES:
+        raise ValueError(
+            f"experiment record 'state' must be one of {EXPERIMENT_STATES}, got {rec.get('state')!r}"
+        )
+    for key in ("samples", "batches"):
+        if not _is_count(rec.get(key)):
+            raise ValueError(f"experiment record {key!r} must be an integer >= 0, got {rec.get(key)!r}")
+    if rec.get("error") is not None and not isinstance(rec["error"], str):
+        raise ValueError(f"experiment record 'error' must be a string or null, got {rec['error']!r}")
+    if rec.get("filter") is not None and not isinstance(rec["filter"], dict):
+        raise ValueError("experiment record 'filter' must be an object or null")
+    return rec
 
 
 def encode_json(obj: object) -> bytes:

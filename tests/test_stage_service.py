@@ -1,57 +1,93 @@
-"""The stage service as a separate process over real Zenoh sessions on loopback."""
+"""The stage service as a separate process over real Zenoh sessions on loopback (and, for an FMU
+failure, in-process on a real StageLoop)."""
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 import pytest
+import zenoh
 from zenoh_helpers import (
     BatchCollector,
     client_session,
-    free_port,
     query,
-    start_service,
+    start_listening,
+    stop_all,
     stop_service,
     wait_alive,
 )
 
 from services import bus
 from services.axes import AXES
+from services.measure.client import StageClient, StageError
 from services.stage.model import load_stage_params
 
 CONSTANT = bus.PHASES.index("constant")
 
 
+def _stage_args(stage_id: str, *extra: str):
+    return lambda port: ("stage", "run", "--id", stage_id, "--listen", f"tcp/127.0.0.1:{port}", *extra)
+
+
 @pytest.fixture(scope="module")
 def stage(tmp_path_factory):
     """One stage service ``t1`` (free-running, 5 kHz) and a client session connected to it."""
-    port = free_port()
     log = tmp_path_factory.mktemp("stage") / "stage.log"
-    proc = start_service("stage", "run", "--id", "t1", "--listen", f"tcp/127.0.0.1:{port}", log_path=log)
-    session = client_session(port)
+    proc, port = start_listening(_stage_args("t1"), log)
     try:
-        wait_alive(session, bus.stage_key("t1"))
-        collector = BatchCollector(session, "t1")
-        yield proc, session, collector, log
-        collector.close()
+        session = client_session(port)
+        try:
+            wait_alive(session, bus.stage_key("t1"))
+            collector = BatchCollector(session, "t1")
+            yield proc, session, collector, port
+            collector.close()
+        finally:
+            session.close()
     finally:
-        session.close()
-        if proc.poll() is None:
-            proc.kill()
+        stop_all([proc])
 
 
-def _scan(session, collector, name: str) -> np.ndarray:
-    reply = query(session, bus.stage_cmd_key("t1", "scan"), {"experiment": name})
-    assert reply["ok"], reply
-    batches = collector.wait_last(name, timeout=240)
+def _spec(inputs=("z",), amplitude: float = 1e-6, period_samples: int = 1000, periods: int = 1) -> dict:
+    lines = [1, 2, 3, 5, 8]
+    return {
+        "format": "stagehil.multisine/1",
+        "rate_hz": 5000.0,
+        "period_samples": period_samples,
+        "periods": periods,
+        "transient_periods": 0,
+        "inputs": list(inputs),
+        "lines": lines,
+        "amplitudes": [[amplitude] * len(lines) for _ in inputs],
+        "phases": [[0.0] * len(lines) for _ in inputs],
+    }
+
+
+def _collect(collector, name: str, samples: int, timeout: float = 240) -> tuple[np.ndarray, dict]:
+    """The data and end record of a finished experiment, checked complete."""
+    record = collector.wait_record(name, timeout)
+    assert record["state"] == "done" and record["error"] is None, record
+    batches = collector.of(name)
     seqs = [b.seq for b in batches]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "missing sequence numbers"
-    assert batches[-1].dropped == 0
-    return np.concatenate([b.data for b in batches])
+    assert batches[-1].dropped == 0 and batches[-1].last
+    assert record["batches"] == len(batches) and record["samples"] == samples
+    data = np.concatenate([b.data for b in batches])
+    assert data.shape[0] == samples
+    return data, record
+
+
+def _scan(session, collector, name: str) -> tuple[np.ndarray, dict]:
+    reply = query(session, bus.stage_cmd_key("t1", "scan"), {"experiment": name})
+    assert reply["ok"], reply
+    return _collect(collector, name, reply["samples"])
 
 
 def test_scan_of_eight_regions_at_half_a_metre_per_second(stage):
     _, session, collector, _ = stage
-    data = _scan(session, collector, "scan-a")
+    data, record = _scan(session, collector, "scan-a")
+    assert record["filter"] is None and record["stage"] == "t1"  # the end record of a normal run
     col = {name: i for i, name in enumerate(bus.COLUMNS)}
     t = data[:, col["t"]]
     dt = np.diff(t)
@@ -81,18 +117,54 @@ def test_status_and_bad_requests(stage):
     _, session, _, _ = stage
     status = query(session, bus.stage_cmd_key("t1", "status"))
     assert status["ok"] and status["stage"] == "t1" and status["rate_hz"] == 5000.0
-    bad = query(session, bus.stage_cmd_key("t1", "excite"), {"spec": {"format": "nope"}})
-    assert not bad["ok"] and "excite" in bad["error"]
-    bad = query(
-        session,
-        bus.stage_cmd_key("t1", "filter"),
+    assert status["state"] == "idle" and status["error"] is None
+
+    def refused(command: str, payload: dict) -> str:
+        reply = query(session, bus.stage_cmd_key("t1", command), payload)
+        assert not reply["ok"], reply
+        return reply["error"]
+
+    assert refused("excite", {"spec": {"format": "nope"}}).startswith(
+        "excite: multisine spec: 'format' is 'nope'"
+    )
+    assert refused("excite", {"spec": _spec(inputs=("x", "bogus"))}) == (
+        "excite: spec input 'bogus' is not an axis name (x, y, theta_z, z, theta_x, theta_y)"
+    )
+    assert refused("excite", {}) == "excite: missing 'spec' (a stagehil.multisine/1 object)"
+    long_spec = _spec(period_samples=10000, periods=400)  # 800 s
+    assert "excite: the experiment would run 800 s of stage time, more than this stage's limit of 600 s" in (
+        refused("excite", {"spec": long_spec})
+    )
+    assert refused("excite", {"spec": _spec(inputs=("x", "theta_y"), amplitude=0.01)}).startswith(
+        "excite: spec input 'x': peak excitation 0.05 exceeds the limit of 0.01"
+    )
+    assert refused("scan", {"experiment": 17}) == "scan: 'experiment' must be a string, got int 17"
+    assert refused("scan", {"experimnt": "a"}).startswith("scan: unknown key(s) ['experimnt']")
+    assert refused("filter", {"format": "stagehil.design/1", "stability": "stable"}) == (
+        "filter: 'stability' must be an object with 'optimized': {'verdict': ...} "
+        "(the certificate of the design's optimized filters)"
+    )
+    assert refused(
+        "filter", {"format": "stagehil.design/1", "stability": {"optimized": {"verdict": "stable"}}}
+    ) == ("filter: 'filters' must be an object with 'optimized': <a stagehil.filterbank/1>")
+    assert refused(
+        "filter",
+        {
+            "format": "stagehil.design/1",
+            "stability": {"optimized": {"verdict": "stable"}},
+            "filters": {"optimized": {"format": "stagehil.filterbank/1", "axes": {"q": []}}},
+        },
+    ).startswith("filter: 'filters.optimized' is not a valid stagehil.filterbank/1: ")
+    assert refused("filter", {"clear": "yes"}) == "filter: 'clear' must be true or false, got 'yes'"
+    error = refused(
+        "filter",
         {
             "format": "stagehil.design/1",
             "stability": {"optimized": {"verdict": "unstable", "reason": "winding 2"}},
             "filters": {"optimized": {}},
         },
     )
-    assert not bad["ok"] and "certificate is 'unstable'" in bad["error"] and "winding 2" in bad["error"]
+    assert "certificate is 'unstable'" in error and "winding 2" in error
     forged = {
         "format": "stagehil.design/1",
         "stability": {"optimized": {"verdict": "stable"}},
@@ -103,9 +175,71 @@ def test_status_and_bad_requests(stage):
             }
         },
     }
-    bad = query(session, bus.stage_cmd_key("t1", "filter"), forged)
-    assert not bad["ok"] and "exact model the loop is unstable" in bad["error"], bad
+    assert "exact model the loop is unstable" in refused("filter", forged)
     assert query(session, bus.stage_cmd_key("t1", "status"))["filter"] is None
+
+
+def test_names_are_unique_and_filters_wait_for_queued_experiments(stage):
+    _, session, collector, _ = stage
+    first = query(session, bus.stage_cmd_key("t1", "scan"), {"experiment": "dup"})
+    assert first["ok"], first
+    again = query(session, bus.stage_cmd_key("t1", "scan"), {"experiment": "dup"})
+    assert not again["ok"] and again["error"].startswith("scan: experiment name 'dup' is already used")
+    busy = query(session, bus.stage_cmd_key("t1", "filter"), {"clear": True})
+    assert not busy["ok"] and busy["error"].startswith("filter refused: experiment dup is ")
+    _collect(collector, "dup", first["samples"])
+    later = query(session, bus.stage_cmd_key("t1", "excite"), {"spec": _spec(), "experiment": "dup"})
+    assert not later["ok"] and "experiment name 'dup' is already used on this stage (done)" in later["error"]
+    assert query(session, bus.stage_cmd_key("t1", "filter"), {"clear": True})["ok"]  # idle again
+
+
+def test_concurrent_scans_plan_from_each_others_end(stage):
+    """Two scan commands at once: the second is planned from where the first ends (no step)."""
+    _, session, collector, _ = stage
+    replies: dict[str, dict] = {}
+
+    def ask(name: str) -> None:
+        replies[name] = query(session, bus.stage_cmd_key("t1", "scan"), {"experiment": name})
+
+    threads = [threading.Thread(target=ask, args=(n,)) for n in ("race-a", "race-b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(r["ok"] for r in replies.values()), replies
+    data = {n: _collect(collector, n, replies[n]["samples"])[0] for n in replies}
+    first, second = sorted(data.values(), key=lambda d: d[0, 0])
+    ref = slice(bus.COLUMNS.index("reference.x"), bus.COLUMNS.index("reference.x") + 6)
+    assert second[0, 0] == pytest.approx(first[-1, 0] + 1 / 5000.0, abs=1e-9)
+    assert np.max(np.abs(second[0, ref] - first[-1, ref])) < 1e-3  # one sample of motion, no jump
+
+
+def test_a_free_running_stage_waits_for_a_slow_subscriber(stage):
+    """Backpressure: a subscriber stuck in its callback for a while makes the free-running stage
+    wait; nothing is dropped and the sequence numbers are contiguous."""
+    _, session, collector, port = stage
+    stalled = threading.Event()
+
+    def slow(batch: bus.SignalBatch) -> None:
+        if batch.experiment == "slow" and not stalled.is_set():
+            stalled.set()
+            time.sleep(1.5)  # well below Zenoh's 5 s block-before-close
+
+    slow_session = client_session(port)
+    try:
+        slow_collector = BatchCollector(slow_session, "t1", on_batch=slow)
+        try:
+            spec = _spec(inputs=("z",), period_samples=10000, periods=15)  # 30 s, 3000 batches
+            reply = query(session, bus.stage_cmd_key("t1", "excite"), {"spec": spec, "experiment": "slow"})
+            assert reply["ok"], reply
+            _, record = _collect(slow_collector, "slow", reply["samples"], timeout=120)
+            _collect(collector, "slow", reply["samples"], timeout=60)
+            assert stalled.is_set() and record["batches"] == 3000
+        finally:
+            slow_collector.close()
+    finally:
+        slow_session.close()
+    assert query(session, bus.stage_cmd_key("t1", "status"))["dropped"] == 0
 
 
 def _model_design(status_rate: float, K: float, zeta: float = 0.01) -> dict:
@@ -135,49 +269,125 @@ def _model_design(status_rate: float, K: float, zeta: float = 0.01) -> dict:
 def test_a_certified_filter_changes_the_next_scan(stage):
     _, session, collector, _ = stage
     col = bus.COLUMNS.index("error.z")
-    before = _scan(session, collector, "scan-before")
+    before, _ = _scan(session, collector, "scan-before")
     design = _model_design(5000.0, K=3.0)
     assert design["stability"]["optimized"]["verdict"] == "stable"
     reply = query(session, bus.stage_cmd_key("t1", "filter"), design)
     assert reply["ok"], reply
     assert query(session, bus.stage_cmd_key("t1", "status"))["filter"] == design["filters"]["optimized"]
-    after = _scan(session, collector, "scan-after")
+    after, record = _scan(session, collector, "scan-after")
+    assert record["filter"] == design["filters"]["optimized"]  # the record says what was installed
     const = before[:, bus.COLUMNS.index("phase")] == CONSTANT
     rms_before = np.sqrt(np.mean(before[const, col] ** 2))
     rms_after = np.sqrt(np.mean(after[const, col] ** 2))
-    assert abs(rms_after - rms_before) > 0.02 * rms_before  # the filter acts on the z errors
+    print(f"z RMS at constant velocity: {rms_before:.3e} -> {rms_after:.3e}")
+    assert rms_after < 0.98 * rms_before  # the filters reject the floor-vibration lines on z
     assert query(session, bus.stage_cmd_key("t1", "filter"), {"clear": True})["filter"] is None
 
 
-def test_sigterm_stops_within_five_seconds(stage):
-    proc, session, _, _ = stage
-    elapsed = stop_service(proc, timeout=5.0)
-    assert elapsed < 5.0 and proc.returncode == 0
-    replies = list(session.liveliness().get(bus.stage_key("t1"), timeout=1.0))
-    assert not any(r.ok is not None for r in replies)
+def test_sigterm_during_a_scan_stops_within_five_seconds(tmp_path):
+    """Its own (paced, so the scan takes real time) stage: SIGTERM mid-scan ends the process within
+    5 s, and the waiting client gets the end record saying "stopped", not a timeout."""
+    proc, port = start_listening(_stage_args("t2", "--paced"), tmp_path / "t2.log")
+    try:
+        session = client_session(port)
+        try:
+            wait_alive(session, bus.stage_key("t2"))
+            collector = BatchCollector(session, "t2")
+            client = StageClient(session, "t2", stall_s=2.0)
+            outcome: dict[str, object] = {}
+
+            def run() -> None:
+                try:
+                    outcome["data"] = client.run("scan", {"experiment": "term"}, timeout_s=120)
+                except StageError as exc:
+                    outcome["error"] = str(exc)
+
+            waiter = threading.Thread(target=run)
+            waiter.start()
+            deadline = time.monotonic() + 30
+            while len(collector.of("term")) < 10:  # the scan is running
+                assert time.monotonic() < deadline and waiter.is_alive(), outcome
+                time.sleep(0.05)
+            elapsed = stop_service(proc, timeout=5.0)
+            waiter.join(30)
+            assert not waiter.is_alive()
+            assert elapsed < 5.0 and proc.returncode == 0
+            error = str(outcome.get("error"))
+            assert "no end-of-experiment record within" not in error  # not a timeout
+            assert error.startswith("experiment term on stage t2 stopped: the stage was shut down"), error
+            assert collector.wait_record("term", 5)["state"] == "stopped"
+            replies = list(session.liveliness().get(bus.stage_key("t2"), timeout=1.0))
+            assert not any(r.ok is not None for r in replies)
+            client.close()
+            collector.close()
+        finally:
+            session.close()
+    finally:
+        stop_all([proc])
+
+
+def test_an_fmu_failure_is_reported_and_refuses_further_experiments():
+    """In-process, a real StageLoop whose FMU is terminated under it: the next experiment fails
+    with the FMU's error, the client hears it at once, and the stage refuses new experiments."""
+    from services.stage.runner import StageLoop
+    from services.stage.service import StageService
+
+    with (
+        StageLoop(rate_hz=5000.0, noise=False) as loop,
+        zenoh.open(bus.zenoh_config("peer")) as session,
+    ):
+        service = StageService(session, "f1", loop)
+        service.start()
+        client = StageClient(session, "f1", stall_s=5.0)
+        try:
+            data = client.run("excite", {"spec": _spec()}, timeout_s=60)  # healthy first
+            assert data.data.shape[0] == 1000 and data.record["state"] == "done"
+            assert data.experiment.startswith("excite-") and len(data.experiment) == len("excite-") + 12
+            loop._fmu.terminate()  # the FMU refuses fmi2DoStep from now on
+            t0 = time.monotonic()
+            with pytest.raises(
+                StageError, match="doomed on stage f1 failed: FmuError: stage FMU: .* after termination"
+            ) as info:
+                client.run("scan", {"experiment": "doomed"}, timeout_s=60)
+            assert time.monotonic() - t0 < 30  # the end record, not the timeout
+            assert "doomed" in str(info.value)
+            status = client.command("status")
+            assert status["state"] == "failed" and "after termination" in status["error"]
+            for command, payload in (("scan", {}), ("excite", {"spec": _spec()})):
+                with pytest.raises(
+                    StageError,
+                    match=f"refused {command}: {command}: refused: the stage has "
+                    "failed and runs no more experiments",
+                ):
+                    client.command(command, payload)
+            with pytest.raises(StageError, match="filter refused: the stage has failed"):
+                client.command("filter", {"clear": True})
+        finally:
+            client.close()
+            service.close()
 
 
 def test_two_stages_side_by_side(tmp_path):
-    ports = [free_port(), free_port()]
-    procs = [
-        start_service(
-            "stage", "run", "--id", sid, "--listen", f"tcp/127.0.0.1:{p}", log_path=tmp_path / f"{sid}.log"
-        )
-        for sid, p in zip(("a", "b"), ports, strict=True)
-    ]
-    session = client_session(*ports)
+    procs, ports = [], []
     try:
         for sid in ("a", "b"):
-            wait_alive(session, bus.stage_key(sid))
-        tokens = {
-            str(r.ok.key_expr)
-            for r in session.liveliness().get("stagehil/stage/*", timeout=2.0)
-            if r.ok is not None
-        }
-        assert {"stagehil/stage/a", "stagehil/stage/b"} <= tokens
-        for sid in ("a", "b"):
-            assert query(session, bus.stage_cmd_key(sid, "status"))["stage"] == sid
+            proc, port = start_listening(_stage_args(sid), tmp_path / f"{sid}.log")
+            procs.append(proc)
+            ports.append(port)
+        session = client_session(*ports)
+        try:
+            for sid in ("a", "b"):
+                wait_alive(session, bus.stage_key(sid))
+            tokens = {
+                str(r.ok.key_expr)
+                for r in session.liveliness().get("stagehil/stage/*", timeout=2.0)
+                if r.ok is not None
+            }
+            assert {"stagehil/stage/a", "stagehil/stage/b"} <= tokens
+            for sid in ("a", "b"):
+                assert query(session, bus.stage_cmd_key(sid, "status"))["stage"] == sid
+        finally:
+            session.close()
     finally:
-        session.close()
-        for proc in procs:
-            stop_service(proc)
+        stop_all(procs)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import zenoh
@@ -40,6 +41,48 @@ def start_service(*args: str, log_path: Path) -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         env={**os.environ},
     )
+
+
+def start_listening(
+    args: Callable[[int], Sequence[str]], log_path: Path, attempts: int = 5, timeout: float = 90.0
+) -> tuple[subprocess.Popen, int]:
+    """Start a service that listens on a fresh loopback port: ``args(port)`` are its CLI arguments.
+
+    ``free_port`` can race with another process taking the port before the service binds it: if
+    the service exits before its port accepts connections, it is started again on another port.
+    Returns the process and its port once the port accepts connections.
+    """
+    for _ in range(attempts):
+        port = free_port()
+        proc = start_service(*args(port), log_path=log_path)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                    pass
+            except OSError:
+                time.sleep(0.1)
+                continue
+            if proc.poll() is None:
+                return proc, port
+        if proc.poll() is None:  # alive but never listening: not a port race
+            proc.kill()
+            proc.wait()
+            raise AssertionError(f"service {list(args(port))} did not listen within {timeout} s")
+    raise AssertionError(f"service {list(args(0))} failed to start {attempts} times (see {log_path})")
+
+
+def stop_all(procs: Sequence[subprocess.Popen], timeout: float = 5.0) -> None:
+    """SIGTERM every process still running (kill it if it does not exit), even if one fails."""
+    errors = []
+    for proc in procs:
+        if proc.poll() is None:
+            try:
+                stop_service(proc, timeout)
+            except AssertionError as exc:
+                errors.append(exc)
+    if errors:
+        raise errors[0]
 
 
 def stop_service(proc: subprocess.Popen, timeout: float = 5.0) -> float:
@@ -76,18 +119,57 @@ def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout
 
 
 class BatchCollector:
-    """Subscribes to a stage's signals and keeps every decoded batch."""
+    """Subscribes to a stage's signals and end-of-experiment records and keeps them all (one
+    subscriber for both keys, so records are handled in order after the batches before them).
 
-    def __init__(self, session: zenoh.Session, stage_id: str) -> None:
+    ``on_batch``: called (outside the lock) before a batch is stored, e.g. to be a slow subscriber.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        stage_id: str,
+        on_batch: Callable[[bus.SignalBatch], None] | None = None,
+    ) -> None:
         self.batches: list[bus.SignalBatch] = []
+        self.records: list[dict] = []
+        self._on_batch = on_batch
+        self._signals = bus.signals_key(stage_id)
+        self._experiments = bus.experiments_key(stage_id)
         self._cond = threading.Condition()
-        self._sub = session.declare_subscriber(bus.signals_key(stage_id), self._on_sample)
+        self._sub = session.declare_subscriber(f"{bus.stage_key(stage_id)}/*", self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        batch = bus.decode_signals(sample.payload.to_bytes(), sample.attachment.to_bytes())
+        key = str(sample.key_expr)
+        if key == self._signals:
+            batch = bus.decode_signals(sample.payload.to_bytes(), sample.attachment.to_bytes())
+            if self._on_batch is not None:
+                self._on_batch(batch)
+            with self._cond:
+                self.batches.append(batch)
+                self._cond.notify_all()
+        elif key == self._experiments:
+            record = bus.decode_experiment_record(sample.payload.to_bytes())
+            with self._cond:
+                self.records.append(record)
+                self._cond.notify_all()
+
+    def wait_record(self, experiment: str, timeout: float) -> dict:
+        """Block until the end-of-experiment record of ``experiment`` arrived; return it."""
+        deadline = time.monotonic() + timeout
         with self._cond:
-            self.batches.append(batch)
-            self._cond.notify_all()
+            while True:
+                found = [r for r in self.records if r["experiment"] == experiment]
+                if found:
+                    return found[0]
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"no end record of {experiment} within {timeout} s")
+                self._cond.wait(left)
+
+    def of(self, experiment: str) -> list[bus.SignalBatch]:
+        with self._cond:
+            return [b for b in self.batches if b.experiment == experiment]
 
     def wait_last(self, experiment: str, timeout: float) -> list[bus.SignalBatch]:
         """Block until the batch flagged ``last`` of ``experiment`` arrived; return its batches."""

@@ -18,7 +18,7 @@ import numpy as np
 from services.axes import AXES
 from services.datafile import write_json_atomic
 from services.frd import FRD
-from services.measure.client import StageClient
+from services.measure.client import StageClient, StageError, experiment_name
 from services.measure.excitation import MultisineSpec
 from services.measure.frd import FRDEstimate, estimate_frd
 from services.measure.spectra import scan_spectra
@@ -56,7 +56,7 @@ class SpectraMeasurement:
     spectra: Spectra
     rms: np.ndarray  # (n_y, n_e) time-domain RMS of each window
     experiment: str
-    filter: dict | None  # the design installed during the scan (None = no filter)
+    filter: dict | None  # the filter bank the stage ran the scan with (its end record; None = none)
     stage_s: float
     wall_s: float
 
@@ -83,10 +83,8 @@ def measure_frd(
     estimate ``G`` from the plant input and output of all of them."""
     t0 = time.perf_counter()
     runs, names, stage_s = [], [], 0.0
-    for j, spec in enumerate(specs):
-        data = client.run(
-            "excite", {"spec": spec.to_json(), "experiment": f"frd-{int(time.time())}-{j + 1}"}, timeout_s
-        )
+    for spec in specs:
+        data = client.run("excite", {"spec": spec.to_json(), "experiment": experiment_name("frd")}, timeout_s)
         inputs = [AXES.index(a) for a in spec.inputs]
         runs.append((data.plant_input[:, inputs], data.output))
         names.append(data.experiment)
@@ -102,16 +100,33 @@ def measure_spectra(
     freq_hz: np.ndarray | None = None,
 ) -> SpectraMeasurement:
     """Scan the 8 regions (after installing ``design``'s filters, or clearing them) and return the
-    error spectra of the last 0.5 s of each region."""
+    error spectra of the last 0.5 s of each region.
+
+    The sidecar's ``filter`` is the bank the stage says it ran the scan with (its end-of-experiment
+    record); if that is not the bank installed here (another client changed it in between), the
+    measurement fails rather than be attributed to the wrong filter."""
     t0 = time.perf_counter()
-    client.command("filter", design if design is not None else {"clear": True})
-    data = client.run("scan", {"experiment": f"scan-{int(time.time())}"}, timeout_s)
+    installed = client.command("filter", design if design is not None else {"clear": True})["filter"]
+    data = client.run("scan", {"experiment": experiment_name("scan")}, timeout_s)
+    if data.filter != installed:
+        raise StageError(
+            f"scan {data.experiment} on stage {client.stage_id} ran with another filter than the one "
+            f"installed for it (changed by another client in between): {_describe(data.filter)} instead "
+            f"of {_describe(installed)}"
+        )
     spectra, rms = scan_spectra(
         data.t, data.error, data.region, data.phase, data.rate_hz, freq_hz=freq_hz, detrend=SCAN_DETREND
     )
     return SpectraMeasurement(
-        spectra, rms, data.experiment, design, data.t.size / data.rate_hz, time.perf_counter() - t0
+        spectra, rms, data.experiment, data.filter, data.t.size / data.rate_hz, time.perf_counter() - t0
     )
+
+
+def _describe(bank: dict | None) -> str:
+    if not bank:
+        return "no filter"
+    axes = bank.get("axes") or {}
+    return "filters on " + ", ".join(f"{a} ({len(r)} resonances)" for a, r in axes.items())
 
 
 def write_dataset(directory: Path, name: str, obj: FRD | Spectra, sidecar: dict) -> Path:

@@ -1,23 +1,28 @@
 """The stage service: the HIL loop (``StageLoop``) behind Zenoh.
 
 - publishes signal batches on ``stagehil/stage/<id>/signals`` (``services.bus`` encoding) from a
-  bounded queue on its own thread, so the loop never waits for the network: when the queue is
-  full (a slow subscriber) the batch is dropped and counted, and ``seq`` shows the gap;
+  bounded queue on its own thread. Free-running, a full queue (a slow subscriber) makes the loop
+  wait: the simulation slows to the network's pace and nothing is lost. Paced (real time), the
+  loop never waits for the network: the batch is dropped and counted, and ``seq`` shows the gap;
+- after every experiment (done, stopped or failed) publishes one end-of-experiment record on
+  ``stagehil/stage/<id>/experiments``, through the same FIFO after the experiment's batches,
+  never dropped;
 - answers ``stagehil/stage/<id>/cmd/{scan,excite,filter,status}`` (JSON in, JSON out);
 - holds the liveliness token ``stagehil/stage/<id>`` while it runs.
 
 Experiments run one at a time on a worker thread, in the order they were asked for. Stage time
-advances only while an experiment runs (the plant is held in between).
+advances only while an experiment runs (the plant is held in between). Experiment names are
+unique per stage run; an experiment is at most ``max_experiment_s`` of stage time. Once the FMU
+has failed the stage refuses new experiments and its status says ``failed`` with the reason.
 """
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import logging
+import math
 import queue
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -29,11 +34,15 @@ from services.discrete import discretize
 from services.filters import FilterBank
 from services.measure.excitation import MultisineSpec
 from services.stage.model import closed_loop_matrix
-from services.stage.runner import LoopBatch, RunStats, StageLoop, filter_state_space
+from services.stage.runner import FmuError, LoopBatch, RunStats, StageLoop, filter_state_space
 from services.stage.trajectory import Plan, disturbance_period_s, hold_plan, synchronized_scan_plan
 
 log = logging.getLogger(__name__)
 COMMANDS = ("scan", "excite", "filter", "status")
+DESIGN_FORMAT = "stagehil.design/1"
+MAX_EXPERIMENT_S = 600.0  # default cap of one experiment's stage time (s)
+MAX_EXCITATION = 1e-2  # default cap of a multisine's peak per axis (m or rad, error units)
+MAX_NAME_LENGTH = 200
 
 
 def batch_matrix(batch: LoopBatch) -> np.ndarray:
@@ -63,72 +72,163 @@ def closed_loop_radius(loop: StageLoop, bank: FilterBank) -> float:
 
 
 class SignalPublisher:
-    """Publishes batches from a bounded queue on a thread of its own; ``submit`` never blocks."""
+    """Publishes signal batches and end-of-experiment records from one bounded FIFO, on a thread
+    of its own (so batches and records leave in the order they were queued).
 
-    def __init__(self, session, stage_id: str, maxsize: int = 500) -> None:
+    ``block``: what :meth:`submit` does when the queue is full: wait for room (free-running stage:
+    backpressure slows the simulation, nothing is lost) or drop and count the batch (paced stage:
+    the loop keeps real time; ``seq`` shows the gap). :meth:`finish` always waits: a record is
+    never dropped. Waiting gives up only after :meth:`abort` (shutdown with a stuck network).
+    """
+
+    def __init__(self, session, stage_id: str, *, block: bool, maxsize: int = 500) -> None:
         import zenoh
 
         self.stage_id = stage_id
-        self._pub = session.declare_publisher(
-            bus.signals_key(stage_id), congestion_control=zenoh.CongestionControl.BLOCK
-        )
+        self.block = bool(block)
+        cc = zenoh.CongestionControl.BLOCK
+        self._pub = session.declare_publisher(bus.signals_key(stage_id), congestion_control=cc)
+        self._records = session.declare_publisher(bus.experiments_key(stage_id), congestion_control=cc)
         self._queue: queue.Queue = queue.Queue(maxsize=maxsize)
         self._seq = itertools.count()
-        self.dropped = 0
-        self.published = 0
+        self._closing = threading.Event()  # no more messages accepted; the thread ends when idle
+        self._stop = threading.Event()  # the thread ends before its next message
+        self._abort = threading.Event()  # waiting submit/finish calls give up
+        self.dropped = 0  # batches dropped by submit (full queue in paced mode, or at shutdown)
+        self.published = 0  # batches handed to Zenoh
+        self.records = 0  # end-of-experiment records handed to Zenoh
+        self.failed = 0  # puts that raised while the publisher was open
+        self.discarded = 0  # messages still queued when close gave up
         self._thread = threading.Thread(target=self._run, name=f"publish-{stage_id}", daemon=True)
         self._thread.start()
 
-    def submit(self, experiment: str, batch: LoopBatch, last: bool) -> None:
-        """Queue one batch (sequence numbers count every batch, dropped ones included)."""
+    def submit(self, experiment: str, batch: LoopBatch, last: bool) -> bool:
+        """Queue one batch (sequence numbers count every batch, dropped ones included); False if
+        it was dropped."""
         message = bus.SignalBatch(
             self.stage_id, next(self._seq), experiment, batch_matrix(batch), self.dropped, last
         )
-        try:
-            self._queue.put_nowait(message)
-        except queue.Full:
+        if self.block:
+            queued = self._put(("batch", message))
+        else:
+            queued = False
+            if not self._closing.is_set():
+                try:
+                    self._queue.put_nowait(("batch", message))
+                    queued = True
+                except queue.Full:
+                    pass
+        if not queued:
             self.dropped += 1
+        return queued
+
+    def finish(self, record: dict) -> bool:
+        """Queue an end-of-experiment record behind the batches already queued, waiting for room
+        (never dropped, unless the publisher is closed or aborted: then False)."""
+        queued = self._put(("record", record))
+        if not queued:
+            log.warning(
+                "stage %s: end record of %s not published (shutting down)",
+                self.stage_id,
+                record.get("experiment"),
+            )
+        return queued
+
+    def abort(self) -> None:
+        """Make waiting :meth:`submit` / :meth:`finish` calls give up (shutdown, stuck network)."""
+        self._abort.set()
+
+    def _put(self, item: tuple) -> bool:
+        """Queue ``item``, waiting for room; False if the publisher is closed, or if it is aborted
+        and there is still no room."""
+        while not self._closing.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                if self._abort.is_set():
+                    break
+        return False
 
     def _run(self) -> None:
-        while True:
-            message = self._queue.get()
-            if message is None:
-                return
-            payload, attachment = bus.encode_signals(message)
+        while not self._stop.is_set():
             try:
-                self._pub.put(payload, attachment=attachment)
-                self.published += 1
-            except Exception:  # a closed session while shutting down: nothing left to deliver to
-                log.exception("publishing batch %d failed", message.seq)
+                kind, message = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                if self._closing.is_set():
+                    return
+                continue
+            try:
+                if kind == "batch":
+                    payload, attachment = bus.encode_signals(message)
+                    self._pub.put(payload, attachment=attachment)
+                    self.published += 1
+                else:
+                    self._records.put(bus.encode_json(message))
+                    self.records += 1
+            except Exception:
+                if self._closing.is_set():  # closed on purpose, e.g. the session is going away
+                    self.discarded += 1
+                else:
+                    self.failed += 1
+                    log.exception("stage %s: publishing %s failed", self.stage_id, kind)
 
     def close(self, timeout: float = 2.0) -> None:
-        """Deliver what is queued (up to ``timeout``), then stop the thread and the publisher."""
-        deadline = time.monotonic() + timeout
-        while not self._queue.empty() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        with contextlib.suppress(queue.Full):
-            self._queue.put_nowait(None)
-        self._thread.join(max(0.0, deadline - time.monotonic()) + 0.1)
-        self._pub.undeclare()
+        """Deliver what is queued (up to ``timeout`` s), then stop the thread and undeclare. Idempotent;
+        later ``submit``/``finish`` calls drop."""
+        if self._closing.is_set() and not self._thread.is_alive():
+            return
+        self._closing.set()
+        self._thread.join(timeout)
+        if self._thread.is_alive():  # the network does not take more: give up what is left
+            self._stop.set()
+            self._abort.set()
+            self._thread.join(0.5)
+        left = self._queue.qsize()
+        if left:
+            self.discarded += left
+            log.warning("stage %s: %d message(s) not published at shutdown", self.stage_id, left)
+        if self._thread.is_alive():  # stuck in a put: the session's close will undeclare
+            log.warning("stage %s: publisher thread still blocked in the network at shutdown", self.stage_id)
+            return
+        for pub in (self._pub, self._records):
+            try:
+                pub.undeclare()
+            except Exception as exc:  # the session may already be closed
+                log.debug("undeclare at shutdown: %r", exc)
 
 
-@dataclass
+@dataclass(eq=False)
 class Experiment:
     id: str
     kind: str
-    plan: Plan
+    plan: Plan | None  # released when the experiment ends
     t_start: float  # stage time (s) at which the plan starts
     state: str = "queued"  # queued | running | done | stopped | failed
     stats: RunStats | None = None
     error: str | None = None
+    filter: dict | None = None  # the filter bank installed while it ran
+    samples: int = field(init=False)
+    rate_hz: float = field(init=False)
+    end_position: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        assert self.plan is not None
+        self.samples = int(self.plan.reference.shape[0])
+        self.rate_hz = float(self.plan.rate_hz)
+        self.end_position = np.array(self.plan.reference[-1])
+
+    @property
+    def t_end(self) -> float:
+        return self.t_start + self.samples / self.rate_hz
 
     def summary(self) -> dict:
         out = {
             "id": self.id,
             "kind": self.kind,
             "state": self.state,
-            "samples": int(self.plan.reference.shape[0]),
-            "stage_s": self.plan.reference.shape[0] / self.plan.rate_hz,
+            "samples": self.samples,
+            "stage_s": self.samples / self.rate_hz,
         }
         if self.stats is not None:
             s = self.stats
@@ -143,22 +243,53 @@ class Experiment:
         return out
 
 
+def _check_keys(request: dict, allowed: tuple[str, ...]) -> None:
+    unknown = sorted(set(request) - set(allowed))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown}; expected {list(allowed)}")
+
+
+def _experiment_name(request: dict) -> str | None:
+    """The requested experiment name (None: the stage picks one); ValueError if it is not usable."""
+    name = request.get("experiment")
+    if name is None:
+        return None
+    if not isinstance(name, str):
+        raise ValueError(f"'experiment' must be a string, got {type(name).__name__} {name!r}")
+    if not name.strip() or len(name) > MAX_NAME_LENGTH or any(ord(c) < 32 for c in name):
+        raise ValueError(
+            f"'experiment' must be a non-empty printable string of at most {MAX_NAME_LENGTH} "
+            f"characters, got {name!r}"
+        )
+    return name
+
+
 @dataclass
 class StageService:
-    """Zenoh front of one ``StageLoop``; ``start()`` declares everything, ``close()`` undoes it."""
+    """Zenoh front of one ``StageLoop``; ``start()`` declares everything, ``close()`` undoes it.
+
+    ``max_experiment_s``: longest experiment accepted (stage time, s); ``max_excitation``: largest
+    multisine peak accepted per axis (m or rad).
+    """
 
     session: object
     stage_id: str
     loop: StageLoop
     paced: bool = False
     batch_s: float = 0.01
+    max_experiment_s: float = MAX_EXPERIMENT_S
+    max_excitation: float = MAX_EXCITATION
     _jobs: queue.Queue = field(default_factory=queue.Queue, init=False)
-    _lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False)  # the state below
+    _plan_lock: threading.Lock = field(default_factory=threading.Lock, init=False)  # plan + enqueue
     _stop: threading.Event = field(default_factory=threading.Event, init=False)
     _current: Experiment | None = field(default=None, init=False)
+    _active: list = field(default_factory=list, init=False)  # queued and running, in order
     _history: deque = field(default_factory=lambda: deque(maxlen=50), init=False)
-    _counter: itertools.count = field(default_factory=itertools.count, init=False)
+    _names: set = field(default_factory=set, init=False)  # every name used since start
+    _counter: itertools.count = field(default_factory=lambda: itertools.count(1), init=False)
     _filter_json: dict | None = field(default=None, init=False)
+    _failure: str | None = field(default=None, init=False)
 
     @property
     def sync_period_s(self) -> float:
@@ -166,7 +297,7 @@ class StageService:
         return disturbance_period_s(self.loop.params)
 
     def start(self) -> None:
-        self.publisher = SignalPublisher(self.session, self.stage_id)
+        self.publisher = SignalPublisher(self.session, self.stage_id, block=not self.paced)
         self._queryables = [
             self.session.declare_queryable(bus.stage_cmd_key(self.stage_id, c), self._handler(c))
             for c in COMMANDS
@@ -176,14 +307,19 @@ class StageService:
         self._worker.start()
 
     def close(self) -> None:
-        """Stop the running experiment, the worker and the publisher; undeclare everything."""
-        self._stop.set()
+        """Stop the running experiment (and end the queued ones) with their end records, stop the
+        worker and the publisher, undeclare everything."""
+        with self._plan_lock:  # no experiment is being queued now, and none will be
+            self._stop.set()
         self._jobs.put(None)
-        self._worker.join(5.0)
         for q in self._queryables:
             q.undeclare()
+        self._worker.join(1.0)  # (the loop checks the stop event before every batch)
+        if self._worker.is_alive():  # waiting to hand a batch to a network that takes nothing
+            self.publisher.abort()
+            self._worker.join(1.0)
+        self.publisher.close(timeout=1.0)  # SIGTERM to exit: well under 5 s even then
         self._token.undeclare()
-        self.publisher.close()
 
     # --- commands --------------------------------------------------------------------------
 
@@ -194,152 +330,268 @@ class StageService:
                     query.payload.to_bytes() if query.payload is not None else None, f"{command} request"
                 )
                 reply = getattr(self, f"cmd_{command}")(request)
-            except (ValueError, KeyError, TypeError) as exc:
+            except ValueError as exc:
                 reply = {"ok": False, "error": f"{command}: {exc}"}
+            except KeyError as exc:
+                reply = {"ok": False, "error": f"{command}: missing key {exc}"}
             except Exception as exc:  # keep the service alive, tell the caller what happened
                 log.exception("command %s failed", command)
-                reply = {"ok": False, "error": f"{command}: internal error: {exc!r}"}
+                reply = {"ok": False, "error": f"{command}: internal error: {type(exc).__name__}: {exc}"}
             query.reply(query.key_expr, bus.encode_json(reply))
 
         return handle
 
+    def failure(self) -> str | None:
+        """Why the stage cannot run experiments any more (the FMU failed), or None."""
+        # StageLoop keeps its own failure (it refuses to run after an FMI error)
+        return self._failure or getattr(self.loop, "_failed", None)
+
     def cmd_scan(self, request: dict) -> dict:
         """Queue the 8-region scan, its regions started on the floor vibration's period (so every
         scan sees the same disturbance, apart from noise)."""
-        position, t_start = self._queued_end()
-        plan = synchronized_scan_plan(
-            self.loop.params, self.loop.rate_hz, position, t_start, self.sync_period_s
-        )
-        return self._enqueue("scan", plan, request.get("experiment"))
+        _check_keys(request, ("experiment",))
+        name = _experiment_name(request)
+        with self._plan_lock:
+            name = self._admit("scan", name)
+            position, t_start = self._queued_end()
+            plan = synchronized_scan_plan(
+                self.loop.params, self.loop.rate_hz, position, t_start, self.sync_period_s
+            )
+            return self._enqueue("scan", plan, name, t_start)
 
     def cmd_excite(self, request: dict) -> dict:
         """Queue an excitation experiment: ``{"spec": <stagehil.multisine/1>, "experiment": name?}``."""
+        _check_keys(request, ("spec", "experiment"))
+        name = _experiment_name(request)
         if "spec" not in request:
             raise ValueError("missing 'spec' (a stagehil.multisine/1 object)")
-        spec = MultisineSpec.from_json(request["spec"])
+        try:
+            spec = MultisineSpec.from_json(request["spec"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"'spec' is not a valid stagehil.multisine/1 object: {exc!r}") from None
+        for axis in spec.inputs:
+            if axis not in AXES:
+                raise ValueError(f"spec input {axis!r} is not an axis name ({', '.join(AXES)})")
         if abs(spec.rate_hz - self.loop.rate_hz) > 1e-9 * self.loop.rate_hz:
             raise ValueError(f"spec rate {spec.rate_hz} Hz differs from the loop rate {self.loop.rate_hz} Hz")
+        self._check_length(spec.duration_s)
+        peak = np.max(np.abs(spec.period_signal()), axis=0)
+        for axis, p in zip(spec.inputs, peak, strict=True):
+            if not (math.isfinite(p) and p <= self.max_excitation):
+                raise ValueError(
+                    f"spec input {axis!r}: peak excitation {p:.3g} exceeds the limit of "
+                    f"{self.max_excitation:g} (m or rad) per axis"
+                )
         signal = spec.signal()
         excitation = np.zeros((signal.shape[0], len(AXES)))
         for j, axis in enumerate(spec.inputs):
             excitation[:, AXES.index(axis)] = signal[:, j]
-        plan = hold_plan(
-            request.get("experiment") or "excite", self.loop.rate_hz, self._queued_end()[0], excitation
-        )
-        return self._enqueue("excite", plan, request.get("experiment"))
+        with self._plan_lock:
+            name = self._admit("excite", name)
+            position, t_start = self._queued_end()
+            plan = hold_plan(name, self.loop.rate_hz, position, excitation)
+            return self._enqueue("excite", plan, name, t_start)
 
     def cmd_filter(self, request: dict) -> dict:
         """Install the optimized filters of a design result (``stagehil.design/1``), or ``{"clear": true}``.
 
-        Refused while an experiment runs or is queued, and unless the design's optimized filters carry
-        a ``stable`` certificate.
+        Refused while an experiment runs or is queued, after an FMU failure, and unless the design's
+        optimized filters carry a ``stable`` certificate and the stage's exact closed loop with them
+        is stable.
         """
-        with self._lock:
-            busy = self._current is not None or not self._jobs.empty()
-            if busy:
-                running = self._current.id if self._current else "a queued experiment"
+        clear = request.get("clear", False)
+        if clear is not True and clear is not False:
+            raise ValueError(f"'clear' must be true or false, got {clear!r}")
+        bank = None
+        if not clear:
+            if request.get("format") != DESIGN_FORMAT:
                 return {
                     "ok": False,
-                    "error": f"filter refused: {running} is running; install filters between experiments",
-                }
-            if request.get("clear"):
-                self.loop.install_filter(None)
-                self._filter_json = None
-                return {"ok": True, "filter": None}
-            if request.get("format") != "stagehil.design/1":
-                return {
-                    "ok": False,
-                    "error": "filter refused: expected a design result (format stagehil.design/1) "
+                    "error": f"filter refused: expected a design result (format {DESIGN_FORMAT}) "
                     'or {"clear": true}',
                 }
-            verdict = request.get("stability", {}).get("optimized", {}).get("verdict")
-            if verdict != "stable":
-                reason = request.get("stability", {}).get("optimized", {}).get("reason", "no certificate")
+            stability = request.get("stability")
+            cert = stability.get("optimized") if isinstance(stability, dict) else None
+            if not isinstance(cert, dict) or not isinstance(cert.get("verdict"), str):
+                raise ValueError(
+                    "'stability' must be an object with 'optimized': {'verdict': ...} "
+                    "(the certificate of the design's optimized filters)"
+                )
+            filters = request.get("filters")
+            if not isinstance(filters, dict) or not isinstance(filters.get("optimized"), dict):
+                raise ValueError("'filters' must be an object with 'optimized': <a stagehil.filterbank/1>")
+            if cert["verdict"] != "stable":
+                reason = cert.get("reason") or "no reason given"
                 return {
                     "ok": False,
-                    "error": f"filter refused: the design's certificate is {verdict!r}, not "
+                    "error": f"filter refused: the design's certificate is {cert['verdict']!r}, not "
                     f"'stable' ({reason})",
                 }
-            bank = FilterBank.from_json(request["filters"]["optimized"])
+            try:
+                bank = FilterBank.from_json(filters["optimized"])
+            except (ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"'filters.optimized' is not a valid stagehil.filterbank/1: {exc}") from None
+            if (refusal := self._filter_refusal()) is not None:  # before the costly check
+                return refusal
             radius = closed_loop_radius(self.loop, bank)
-            if radius >= 1.0:
+            if not radius < 1.0:
                 return {
                     "ok": False,
                     "error": f"filter refused: the certificate says stable, but with this stage's "
                     f"exact model the loop is unstable (spectral radius {radius:.6f})",
                 }
+        with self._lock:  # no experiment can be queued while this is held
+            if (refusal := self._filter_refusal(locked=True)) is not None:
+                return refusal
             self.loop.install_filter(bank)
-            self._filter_json = bank.to_json()
+            self._filter_json = None if bank is None else bank.to_json()
             return {"ok": True, "filter": self._filter_json}
+
+    def _filter_refusal(self, locked: bool = False) -> dict | None:
+        if not locked:
+            with self._lock:
+                return self._filter_refusal(locked=True)
+        if (failure := self.failure()) is not None:
+            return {"ok": False, "error": f"filter refused: the stage has failed ({failure})"}
+        if self._active:
+            exp = self._active[0]
+            return {
+                "ok": False,
+                "error": f"filter refused: experiment {exp.id} is {exp.state}"
+                + (f" (and {len(self._active) - 1} more queued)" if len(self._active) > 1 else "")
+                + "; install filters between experiments",
+            }
+        return None
 
     def cmd_status(self, request: dict) -> dict:
         del request
         with self._lock:
             current = self._current.summary() if self._current else None
+            failure = self.failure()
             return {
                 "ok": True,
                 "stage": self.stage_id,
-                "state": "running" if current else "idle",
+                "state": "failed" if failure else ("running" if current else "idle"),
+                "error": failure,
                 "current": current,
-                "queued": self._jobs.qsize(),
+                "queued": sum(e.state == "queued" for e in self._active),
                 "t": self.loop.t,
                 "rate_hz": self.loop.rate_hz,
                 "paced": self.paced,
+                "max_experiment_s": self.max_experiment_s,
                 "filter": self._filter_json,
                 "published": self.publisher.published,
                 "dropped": self.publisher.dropped,
                 "history": [e.summary() for e in self._history],
             }
 
-    # --- the worker ---------------------------------------------------------------------------
+    # --- queueing (callers hold _plan_lock) ----------------------------------------------------
+
+    def _admit(self, kind: str, name: str | None) -> str:
+        """The experiment's name, if the stage takes a new experiment now; else ValueError."""
+        if self._stop.is_set():
+            raise ValueError("the stage is shutting down")
+        if (failure := self.failure()) is not None:
+            raise ValueError(f"refused: the stage has failed and runs no more experiments ({failure})")
+        with self._lock:
+            if name is None:
+                name = next(n for k in self._counter if (n := f"{kind}-{k}") not in self._names)
+            elif name in self._names:
+                known = next((e for e in reversed(self._history) if e.id == name), None)
+                where = f"{known.state}" if known is not None else "in this stage's history"
+                raise ValueError(f"experiment name {name!r} is already used on this stage ({where})")
+        return name
+
+    def _check_length(self, stage_s: float) -> None:
+        if stage_s > self.max_experiment_s:
+            raise ValueError(
+                f"the experiment would run {stage_s:.6g} s of stage time, more than this stage's limit "
+                f"of {self.max_experiment_s:g} s (max_experiment_s); split it into shorter experiments"
+            )
 
     def _queued_end(self) -> tuple[np.ndarray, float]:
         """Position and stage time at which the next queued experiment will start."""
         with self._lock:
-            pending = [e for e in self._history if e.state in ("queued", "running")]
-        if not pending:
-            return self.loop.position, self.loop.t
-        last = pending[-1]
-        return last.plan.reference[-1], last.t_start + last.plan.n / last.plan.rate_hz
+            last = self._active[-1] if self._active else None
+            if last is None:  # nothing queued or running: the loop is where the last one left it
+                return self.loop.position.copy(), self.loop.t
+            return last.end_position, last.t_end
 
-    def _enqueue(self, kind: str, plan: Plan, name: str | None) -> dict:
-        exp_id = name or f"{kind}-{next(self._counter) + 1}"
-        exp = Experiment(exp_id, kind, plan, t_start=self._queued_end()[1])
+    def _enqueue(self, kind: str, plan: Plan, name: str, t_start: float) -> dict:
+        self._check_length(plan.n / plan.rate_hz)
+        exp = Experiment(name, kind, plan, t_start=t_start)
         with self._lock:
+            self._names.add(name)
+            self._active.append(exp)
             self._history.append(exp)
+            queued = len(self._active)
         self._jobs.put(exp)
         return {
             "ok": True,
-            "experiment": exp_id,
-            "samples": int(plan.reference.shape[0]),
-            "stage_s": plan.reference.shape[0] / plan.rate_hz,
-            "queued": self._jobs.qsize(),
+            "experiment": name,
+            "samples": exp.samples,
+            "stage_s": exp.samples / exp.rate_hz,
+            "queued": queued,
         }
 
+    # --- the worker ---------------------------------------------------------------------------
+
     def _work(self) -> None:
-        while not self._stop.is_set():
+        while True:
             exp = self._jobs.get()
             if exp is None:
                 return
+            counts = {"samples": 0, "batches": 0}
             with self._lock:
-                self._current, exp.state = exp, "running"
+                shutting_down = self._stop.is_set()
+                if not shutting_down:  # from here on the experiment is no longer "queued"
+                    self._current, exp.state, exp.filter = exp, "running", self._filter_json
+            if shutting_down:
+                self._end(exp, "stopped", "the stage shut down before the experiment started", counts)
+                continue
             try:
-                exp.stats = self._run(exp)
-                exp.state = "stopped" if exp.stats.stopped else "done"
+                exp.stats = self._run(exp, counts)
+                if exp.stats.stopped:
+                    state, error = "stopped", "the stage was shut down during the experiment"
+                else:
+                    state, error = "done", None
             except Exception as exc:
                 log.exception("experiment %s failed", exp.id)
-                exp.state, exp.error = "failed", repr(exc)
-            with self._lock:
-                self._current = None
+                state, error = "failed", f"{type(exc).__name__}: {exc}"
+                if isinstance(exc, FmuError):
+                    with self._lock:
+                        self._failure = f"the FMU failed during {exp.id}: {exc}"
+            self._end(exp, state, error, counts)
 
-    def _run(self, exp: Experiment) -> RunStats:
+    def _end(self, exp: Experiment, state: str, error: str | None, counts: dict) -> None:
+        """Mark the experiment ended (so it no longer counts as busy), then queue its end record."""
+        with self._lock:
+            exp.state, exp.error = state, error
+            if exp in self._active:
+                self._active.remove(exp)
+            if self._current is exp:
+                self._current = None
+            exp.plan = None  # the history keeps summaries, not plans
+        self.publisher.finish(
+            bus.experiment_record(
+                self.stage_id,
+                exp.id,
+                state,
+                error=error,
+                samples=counts["samples"],
+                batches=counts["batches"],
+                filter=exp.filter,
+            )
+        )
+
+    def _run(self, exp: Experiment, counts: dict) -> RunStats:
         """Run one experiment, publishing every batch; the final batch is flagged ``last``."""
-        total, sent = exp.plan.reference.shape[0], 0
+        assert exp.plan is not None
 
         def on_batch(batch: LoopBatch) -> None:
-            nonlocal sent
-            sent += batch.t.shape[0]
-            self.publisher.submit(exp.id, batch, last=sent >= total)
+            counts["samples"] += batch.t.shape[0]
+            counts["batches"] += 1
+            self.publisher.submit(exp.id, batch, last=counts["samples"] >= exp.samples)
 
         batch_samples = max(1, round(self.batch_s * self.loop.rate_hz))
         return self.loop.run(
