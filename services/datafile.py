@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
@@ -323,3 +324,60 @@ def write_json_atomic(path: Path, data: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(data, indent=2) + "\n")
     tmp.replace(path)
+
+
+@dataclass(frozen=True)
+class FileLayout:
+    """How a (frequency grid, (n_f, n_rows, n_cols) complex array, row names, column names) container
+    maps onto the file formats: the array's key, the two name keys, the CSV channel separator."""
+
+    values_key: str
+    rows_key: str
+    cols_key: str
+    csv_sep: str
+    dims: str  # e.g. "(n_f, n_y, n_u)", for messages
+    cols_are_axes: bool = True
+
+
+def save_container(
+    path: Path | str,
+    layout: FileLayout,
+    freq_hz: np.ndarray,
+    values: np.ndarray,
+    rows: Sequence[str],
+    cols: Sequence[str],
+) -> None:
+    """Write a container to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically."""
+    path = Path(path)
+    if suffix_of(path) == ".csv":
+        write_csv(path, freq_hz, values, rows, cols, sep=layout.csv_sep)
+        return
+    write_arrays(
+        path,
+        {
+            "freq_hz": freq_hz,
+            layout.values_key: values,
+            layout.rows_key: np.array(rows),
+            layout.cols_key: np.array(cols),
+        },
+    )
+
+
+def load_container(path: Path | str, layout: FileLayout) -> tuple[np.ndarray, np.ndarray, tuple, tuple, str]:
+    """Read ``(freq_hz, values, rows, cols, source)`` from ``.npz``, ``.mat`` or ``.csv``; grid, names and
+    (for MATLAB's squeezed arrays) the shape are checked here, the rest by the container."""
+    path = Path(path)
+    src = str(path)
+    if suffix_of(path) == ".csv":
+        freq, values, rows, cols = read_csv(path, sep=layout.csv_sep)
+        return freq, values, rows, cols, src
+    data = read_arrays(path, ("freq_hz", layout.values_key, layout.rows_key, layout.cols_key))
+    freq = check_frequency_grid(np.atleast_1d(data["freq_hz"]), src)
+    rows = check_names(names_from_mat(data[layout.rows_key]), src, layout.rows_key)
+    cols = check_names(
+        names_from_mat(data[layout.cols_key]), src, layout.cols_key, axes_only=layout.cols_are_axes
+    )
+    values = data[layout.values_key]
+    if path.suffix.lower() == ".mat":  # MATLAB drops singleton dimensions
+        values = mat_array(values, src, layout.values_key, (freq.size, len(rows), len(cols)), layout.dims)
+    return freq, values, rows, cols, src

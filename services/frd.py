@@ -25,19 +25,15 @@ import numpy as np
 
 from services.datafile import (
     DataError,
+    FileLayout,
     check_complex_array,
     check_frequency_grid,
     check_names,
-    mat_array,
-    names_from_mat,
-    read_arrays,
-    read_csv,
-    suffix_of,
-    write_arrays,
-    write_csv,
+    load_container,
+    save_container,
 )
 
-_KEYS = ("freq_hz", "response", "outputs", "inputs")
+LAYOUT = FileLayout("response", "outputs", "inputs", csv_sep="/", dims="(n_f, n_y, n_u)")
 _MATCH_RTOL = 1e-9
 
 
@@ -123,36 +119,12 @@ class FRD:
 
     def save(self, path: Path | str) -> None:
         """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically."""
-        path = Path(path)
-        if suffix_of(path) == ".csv":
-            write_csv(path, self.freq_hz, self.response, self.outputs, self.inputs, sep="/")
-            return
-        write_arrays(
-            path,
-            {
-                "freq_hz": self.freq_hz,
-                "response": self.response,
-                "outputs": np.array(self.outputs),
-                "inputs": np.array(self.inputs),
-            },
-        )
+        save_container(path, LAYOUT, self.freq_hz, self.response, self.outputs, self.inputs)
 
     @classmethod
     def load(cls, path: Path | str) -> FRD:
         """Read ``.npz``, ``.mat`` or ``.csv`` (by suffix) and validate; errors name the file and key."""
-        path = Path(path)
-        if suffix_of(path) == ".csv":
-            freq, resp, outputs, inputs = read_csv(path, sep="/")
-            return cls(freq, resp, outputs, inputs, source=str(path))
-        src = str(path)
-        data = read_arrays(path, _KEYS)
-        freq = check_frequency_grid(np.atleast_1d(data["freq_hz"]), src)
-        outputs = check_names(names_from_mat(data["outputs"]), src, "outputs")
-        inputs = check_names(names_from_mat(data["inputs"]), src, "inputs")
-        response = data["response"]
-        if path.suffix.lower() == ".mat":  # MATLAB drops singleton dimensions
-            shape = (freq.size, len(outputs), len(inputs))
-            response = mat_array(response, src, "response", shape, "(n_f, n_y, n_u)")
+        freq, response, outputs, inputs, src = load_container(path, LAYOUT)
         return cls(freq, response, outputs, inputs, source=src)
 
 

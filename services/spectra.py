@@ -23,20 +23,16 @@ import numpy as np
 
 from services.datafile import (
     DataError,
+    FileLayout,
     check_complex_array,
     check_frequency_grid,
     check_names,
-    mat_array,
-    names_from_mat,
-    read_arrays,
-    read_csv,
-    suffix_of,
-    write_arrays,
-    write_csv,
+    load_container,
+    save_container,
 )
 from services.frd import FRD
 
-_KEYS = ("freq_hz", "spectra", "outputs", "regions")
+LAYOUT = FileLayout("spectra", "outputs", "regions", csv_sep="@", dims="(n_f, n_y, n_e)", cols_are_axes=False)
 
 
 @dataclass(frozen=True)
@@ -101,36 +97,12 @@ class Spectra:
 
     def save(self, path: Path | str) -> None:
         """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically."""
-        path = Path(path)
-        if suffix_of(path) == ".csv":
-            write_csv(path, self.freq_hz, self.spectra, self.outputs, self.regions, sep="@")
-            return
-        write_arrays(
-            path,
-            {
-                "freq_hz": self.freq_hz,
-                "spectra": self.spectra,
-                "outputs": np.array(self.outputs),
-                "regions": np.array(self.regions),
-            },
-        )
+        save_container(path, LAYOUT, self.freq_hz, self.spectra, self.outputs, self.regions)
 
     @classmethod
     def load(cls, path: Path | str) -> Spectra:
         """Read ``.npz``, ``.mat`` or ``.csv`` (by suffix) and validate; errors name the file and key."""
-        path = Path(path)
-        if suffix_of(path) == ".csv":
-            freq, values, outputs, regions = read_csv(path, sep="@")
-            return cls(freq, values, outputs, regions, source=str(path))
-        src = str(path)
-        data = read_arrays(path, _KEYS)
-        freq = check_frequency_grid(np.atleast_1d(data["freq_hz"]), src)
-        outputs = check_names(names_from_mat(data["outputs"]), src, "outputs")
-        regions = check_names(names_from_mat(data["regions"]), src, "regions", axes_only=False)
-        values = data["spectra"]
-        if path.suffix.lower() == ".mat":  # MATLAB squeezes singleton dimensions
-            shape = (freq.size, len(outputs), len(regions))
-            values = mat_array(values, src, "spectra", shape, "(n_f, n_y, n_e)")
+        freq, values, outputs, regions, src = load_container(path, LAYOUT)
         return cls(freq, values, outputs, regions, source=src)
 
 
