@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.axes import AXES
+from services.datafile import json_safe
 
 SIGNALS_FORMAT = "stagehil.signals/1"
 EXPERIMENT_FORMAT = "stagehil.experiment/1"
@@ -249,8 +250,8 @@ def decode_experiment_record(payload: bytes) -> dict:
 
 
 def encode_json(obj: object) -> bytes:
-    """Command / reply payloads: compact UTF-8 JSON."""
-    return json.dumps(obj, separators=(",", ":")).encode()
+    """Command / reply payloads: compact UTF-8 JSON (non-finite numbers as null)."""
+    return json.dumps(json_safe(obj), separators=(",", ":"), allow_nan=False).encode()
 
 
 def decode_json(payload: bytes | None, what: str = "payload") -> dict:

@@ -83,18 +83,26 @@ def _zenoh_config(command: str, args: argparse.Namespace):
         return None, _error(command, f"bad zenoh endpoint or mode: {_zenoh_message(exc)}", 2)
 
 
+def _bad_stage_id(command: str, stage_id: str) -> int | None:
+    """Exit code 2 (with the message printed) if ``stage_id`` cannot be used in key expressions."""
+    from services import bus
+
+    try:
+        bus.stage_key(stage_id)
+    except ValueError as exc:
+        return _error(command, exc, 2)
+    return None
+
+
 def _cmd_stage_run(args: argparse.Namespace) -> int:
     """``stagehil stage run``: 0 after SIGINT/SIGTERM, 2 bad input (id, endpoint, parameters), 1 failed."""
     import zenoh
 
-    from services import bus
     from services.stage.service import serve
 
     cmd = "stage run"
-    try:
-        bus.stage_key(args.id)
-    except ValueError as exc:
-        return _error(cmd, exc, 2)
+    if (code := _bad_stage_id(cmd, args.id)) is not None:
+        return code
     if not (args.rate > 0 and args.batch_ms > 0):
         return _error(cmd, f"--rate ({args.rate} Hz) and --batch-ms ({args.batch_ms}) must be > 0", 2)
     _, code = _zenoh_config(cmd, args)
@@ -131,22 +139,19 @@ def _cmd_measure(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from services import bus
-    from services.design.cli import _writable
+    from services.datafile import unwritable_reason
     from services.measure.campaign import measure_frd, measure_spectra, write_dataset
     from services.measure.client import StageClient, StageError
     from services.measure.excitation import default_frd_experiments
-    from services.measure.service import check_design, json_safe
+    from services.measure.service import check_design
 
     cmd = f"measure {args.measure_command}"
-    try:
-        bus.stage_key(args.stage)
-    except ValueError as exc:
-        return _error(cmd, exc, 2)
+    if (code := _bad_stage_id(cmd, args.stage)) is not None:
+        return code
     out = args.out
     if out.suffix != ".npz":
         return _error(cmd, f"--out {out}: a dataset is written as .npz (its .json sidecar beside it)", 2)
-    problem = _writable(out)
+    problem = unwritable_reason(out)
     if problem:
         return _error(cmd, problem, 2)
     design = None
@@ -185,7 +190,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
         finally:
             client.close()
     try:
-        path = write_dataset(out.parent, out.stem, obj, json_safe(sidecar))
+        path = write_dataset(out.parent, out.stem, obj, sidecar)
     except OSError as exc:
         return _error(cmd, f"--out {out}: could not write the dataset: {exc}", 1)
     print(f"{args.measure_command}: {result.stage_s:.1f} s stage time, {result.wall_s:.1f} s wall -> {path}")
@@ -196,20 +201,17 @@ def _cmd_measure_serve(args: argparse.Namespace) -> int:
     """``stagehil measure serve``: 0 after SIGINT/SIGTERM, 2 bad input (stage id, --data, endpoint)."""
     import zenoh
 
-    from services import bus
-    from services.design.cli import _writable
+    from services.datafile import unwritable_reason
     from services.measure.service import serve
 
     cmd = "measure serve"
-    try:
-        bus.stage_key(args.stage)
-    except ValueError as exc:
-        return _error(cmd, exc, 2)
+    if (code := _bad_stage_id(cmd, args.stage)) is not None:
+        return code
     try:
         args.data.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         return _error(cmd, f"--data {args.data}: {exc.strerror or exc}", 2)
-    problem = _writable(args.data / "dataset.npz")
+    problem = unwritable_reason(args.data / "dataset.npz")
     if problem:
         return _error(cmd, f"--data {args.data}: {problem}", 2)
     _, code = _zenoh_config(cmd, args)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import csv
 import json
+import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -322,7 +324,7 @@ def write_json_atomic(path: Path, data: dict) -> None:
     """Write ``data`` as JSON via a temporary file and rename, so a crash never leaves half a file."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
     tmp.replace(path)
 
 
@@ -381,3 +383,31 @@ def load_container(path: Path | str, layout: FileLayout) -> tuple[np.ndarray, np
     if path.suffix.lower() == ".mat":  # MATLAB drops singleton dimensions
         values = mat_array(values, src, layout.values_key, (freq.size, len(rows), len(cols)), layout.dims)
     return freq, values, rows, cols, src
+
+
+def json_safe(obj: object) -> object:
+    """``obj`` with non-finite floats replaced by None and numpy scalars/arrays made plain, so that
+    ``json.dumps`` writes valid JSON (it would write ``NaN``/``Infinity`` otherwise)."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def unwritable_reason(path: Path) -> str | None:
+    """None if ``path`` can be written, else why not (checked before a long computation)."""
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        return f"{path}: the directory {parent} does not exist"
+    if not os.access(parent, os.W_OK):
+        return f"{path}: the directory {parent} is not writable"
+    return None

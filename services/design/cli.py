@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from services.datafile import DataError, write_json_atomic
+from services.datafile import DataError, unwritable_reason, write_json_atomic
 from services.design.ccp import Iterate
 from services.design.config import ConfigError, load_config
 from services.design.engine import design
@@ -27,21 +26,11 @@ def _progress(it: Iterate) -> None:
     )
 
 
-def _writable(path: Path) -> str | None:
-    """None if ``path`` can be written, else why not (checked before a long computation)."""
-    parent = Path(path).resolve().parent
-    if not parent.is_dir():
-        return f"{path}: the directory {parent} does not exist"
-    if not os.access(parent, os.W_OK):
-        return f"{path}: the directory {parent} is not writable"
-    return None
-
-
 def run_design(
     frd_paths: Sequence[Path], spectra_path: Path, config_path: Path, out: Path, quiet: bool = False
 ) -> int:
     """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input)."""
-    problem = _writable(out)
+    problem = unwritable_reason(out)
     if problem:
         print(f"stagehil design: error: {problem}", file=sys.stderr)
         return 2
@@ -107,7 +96,7 @@ def run_export(
         )
         return 2
     for path in (json_out, header_out):
-        problem = _writable(path) if path is not None else None
+        problem = unwritable_reason(path) if path is not None else None
         if problem:
             print(f"stagehil filters export: error: {problem}", file=sys.stderr)
             return 2

@@ -472,6 +472,23 @@ def _base_phases(
     raise ValueError(f"unknown phase_method {phase_method!r}; use one of {PHASE_METHODS}")
 
 
+def _multisine(
+    rate_hz: float,
+    period_samples: int,
+    lines: np.ndarray,
+    amplitude: Any,
+    inputs: Sequence[str],
+    periods: int,
+    transient_periods: int,
+    phase_method: str,
+    seed: int,
+) -> MultisineSpec:
+    lines = np.asarray(lines)
+    a = _amplitude_matrix(amplitude, len(inputs), lines.size)
+    phases = _base_phases(lines, a, phase_method, seed, period_samples)
+    return MultisineSpec(rate_hz, period_samples, periods, transient_periods, lines, a, phases, tuple(inputs))
+
+
 def random_phase_multisine(
     rate_hz: float,
     period_samples: int,
@@ -483,17 +500,8 @@ def random_phase_multisine(
     seed: int = 0,
 ) -> MultisineSpec:
     """A multisine with independent random phases per input and line (seeded)."""
-    lines = np.asarray(lines)
-    a = _amplitude_matrix(amplitude, len(inputs), lines.size)
-    return MultisineSpec(
-        rate_hz,
-        period_samples,
-        periods,
-        transient_periods,
-        lines,
-        a,
-        random_phases(a.shape[0], a.shape[1], seed),
-        tuple(inputs),
+    return _multisine(
+        rate_hz, period_samples, lines, amplitude, inputs, periods, transient_periods, "random", seed
     )
 
 
@@ -507,17 +515,8 @@ def schroeder_multisine(
     transient_periods: int = 0,
 ) -> MultisineSpec:
     """A multisine with Schroeder phases (per input, from that input's amplitude profile)."""
-    lines = np.asarray(lines)
-    a = _amplitude_matrix(amplitude, len(inputs), lines.size)
-    return MultisineSpec(
-        rate_hz,
-        period_samples,
-        periods,
-        transient_periods,
-        lines,
-        a,
-        schroeder_phases(lines, a),
-        tuple(inputs),
+    return _multisine(
+        rate_hz, period_samples, lines, amplitude, inputs, periods, transient_periods, "schroeder", 0
     )
 
 

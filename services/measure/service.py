@@ -24,16 +24,14 @@ from __future__ import annotations
 
 import itertools
 import logging
-import math
 import queue
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from services import bus
+from services.datafile import json_safe
 from services.measure.campaign import measure_frd, measure_spectra, write_dataset
 from services.measure.client import StageClient
 from services.measure.excitation import default_frd_experiments
@@ -42,24 +40,6 @@ log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
 DESIGN_FORMAT = "stagehil.design/1"
 ACTIVE = ("queued", "running")
-
-
-def json_safe(obj: object) -> object:
-    """``obj`` with non-finite floats replaced by None and numpy scalars/arrays made plain, so that
-    ``json.dumps`` writes valid JSON (it would write ``NaN``/``Infinity`` otherwise)."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return json_safe(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    return obj
 
 
 def check_name(name: object) -> str:
@@ -160,7 +140,7 @@ class MeasureService:
                 log.exception("%s request failed", command)
                 reply = {"ok": False, "error": f"{command}: internal error: {exc!r}"}
             try:
-                payload = bus.encode_json(json_safe(reply))
+                payload = bus.encode_json(reply)
             except Exception as exc:
                 log.exception("%s reply not encodable", command)
                 payload = bus.encode_json({"ok": False, "error": f"{command}: internal error: {exc!r}"})
@@ -222,7 +202,7 @@ class MeasureService:
                 else:
                     result = measure_spectra(self.client, job.design, self.timeout_s)
                     data = result.spectra
-                path = write_dataset(self.data_dir, job.name, data, json_safe(result.sidecar(self.stage_id)))
+                path = write_dataset(self.data_dir, job.name, data, result.sidecar(self.stage_id))
                 with self._lock:
                     job.summary = json_safe({"stage_s": result.stage_s, "wall_s": result.wall_s})
                     job.path, job.state = str(path), "done"
