@@ -5,7 +5,7 @@ filters on each of x, z, theta_x, theta_y, chosen automatically).
 Prints the median wall time of the whole design (data checks, initial design, CCP, certificates,
 metrics) over 5 runs after one warm-up, the iterations and the improvement in fro_integral.
 ``--baseline`` also runs the straightforward cvxpy port (every row, problem rebuilt every
-iteration, ``services.design.reference``) from the same start and compares the optimum.
+iteration, ``stagehil.design.reference``) from the same start and compares the optimum.
 
 Run: ``python benchmarks/bench_design.py [--baseline]``.
 """
@@ -16,10 +16,10 @@ import argparse
 import statistics
 import time
 
-from services.design.config import AxisConfig, DesignConfig
-from services.design.engine import design, prepare
-from services.design.reference import reference_ccp
-from services.examples import six_dof_data
+from stagehil.design.config import AxisConfig, DesignConfig
+from stagehil.design.engine import design, prepare
+from stagehil.design.reference import reference_ccp
+from stagehil.examples import six_dof_data
 
 
 def main(runs: int = 5, baseline: bool = False) -> None:

@@ -18,8 +18,7 @@ from pathlib import Path
 
 from fmpy import read_model_description
 from fmpy.fmi2 import FMU2Slave, fmi2True
-
-from services.stage.fmu_build import build_fmu
+from stagehil.stage.fmu_build import build_fmu
 
 
 def _bench(fmu_path: Path, steps: int, h: float) -> dict[str, float]:

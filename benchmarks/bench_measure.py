@@ -23,16 +23,15 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-
-from services import bus
-from services.design.config import AxisConfig, DesignConfig
-from services.design.engine import design
-from services.design.metrics import fro_integral, scaling
-from services.measure.campaign import measure_frd, measure_spectra
-from services.measure.client import StageClient
-from services.measure.excitation import default_frd_experiments
-from services.stage.controller import design_controller
-from services.stage.model import load_stage_params, sampled_open_loop
+from stagehil import bus
+from stagehil.design.config import AxisConfig, DesignConfig
+from stagehil.design.engine import design
+from stagehil.design.metrics import fro_integral, scaling
+from stagehil.measure.campaign import measure_frd, measure_spectra
+from stagehil.measure.client import StageClient
+from stagehil.measure.excitation import default_frd_experiments
+from stagehil.stage.controller import design_controller
+from stagehil.stage.model import load_stage_params, sampled_open_loop
 
 
 def _port() -> int:
@@ -49,7 +48,7 @@ def main() -> None:
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "stagehil.cli",
             "stage",
             "run",
             "--id",

@@ -1,4 +1,4 @@
-"""Real-time factor of the HIL loop (services.stage.runner) with 3 resonant filters on 4 axes.
+"""Real-time factor of the HIL loop (stagehil.stage.runner) with 3 resonant filters on 4 axes.
 
 Usage: ``python benchmarks/bench_stage.py [--paced-seconds S] [--batch-ms MS] [--repeat N]``
 
@@ -16,13 +16,12 @@ import math
 import os
 
 import numpy as np
-
-from services.discrete import discretize
-from services.filters import FilterBank, Resonance
-from services.stage.fmu_build import build_fmu
-from services.stage.model import closed_loop_matrix, load_stage_params
-from services.stage.runner import LoopBatch, StageLoop, filter_state_space
-from services.stage.trajectory import Plan, scan_plan
+from stagehil.discrete import discretize
+from stagehil.filters import FilterBank, Resonance
+from stagehil.stage.fmu_build import build_fmu
+from stagehil.stage.model import closed_loop_matrix, load_stage_params
+from stagehil.stage.runner import LoopBatch, StageLoop, filter_state_space
+from stagehil.stage.trajectory import Plan, scan_plan
 
 FILTER_AXES = ("x", "y", "theta_z", "theta_y")
 FILTER_HZ = (4.0, 8.0, 16.0)  # cable-carrier and motor-ripple lines at 0.5 m/s

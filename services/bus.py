@@ -18,7 +18,7 @@ JSON ``{"format": "stagehil.signals/1", "stage": id, "seq": n, "experiment": str
 subscriber), ``last`` marks the final batch of an experiment. Columns, in order: ``t`` (stage
 time, s), ``reference.<axis>``, ``error.<axis>``, ``plant_input.<axis>`` (the input of the open
 loop G, after the excitation is added), ``excitation.<axis>``, ``region`` (0 = none, 1..8) and
-``phase`` (see ``PHASES``), with axes in ``services.axes.AXES`` order. Decode with
+``phase`` (see ``PHASES``), with axes in ``stagehil.axes.AXES`` order. Decode with
 ``np.frombuffer(payload, "<f8").reshape(rows, len(columns))``.
 
 End-of-experiment record (``stagehil.experiment/1``), published once after every experiment
@@ -41,9 +41,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from services.axes import AXES
-from services.datafile import json_safe
+from stagehil.axes import AXES
+from stagehil.datafile import json_safe
 
 SIGNALS_FORMAT = "stagehil.signals/1"
 EXPERIMENT_FORMAT = "stagehil.experiment/1"

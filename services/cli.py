@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 def _cmd_fmu_build(args: argparse.Namespace) -> int:
-    from services.stage.fmu_build import build_fmu
+    from stagehil.stage.fmu_build import build_fmu
 
     path = build_fmu(out=args.out, params=args.params)
     print(path)
@@ -17,7 +17,7 @@ def _cmd_fmu_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_example(args: argparse.Namespace) -> int:
-    from services.examples import write_example
+    from stagehil.examples import write_example
 
     for kind, path in write_example(args.out, seed=args.seed).items():
         print(f"{kind}: {path}")
@@ -25,7 +25,7 @@ def _cmd_example(args: argparse.Namespace) -> int:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    from services.design.cli import run_design
+    from stagehil.design.cli import run_design
 
     return run_design(
         frd_paths=args.frd, spectra_path=args.spectra, config_path=args.config, out=args.out, quiet=args.quiet
@@ -33,7 +33,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 
 def _cmd_filters_export(args: argparse.Namespace) -> int:
-    from services.design.cli import run_export
+    from stagehil.design.cli import run_export
 
     return run_export(
         args.design, args.which, args.rate, args.json, args.header, (args.band[0], args.band[1])
@@ -74,8 +74,7 @@ def _zenoh_config(command: str, args: argparse.Namespace):
     """``(config, None)`` from the session arguments, or ``(None, exit code 2)`` with the message
     printed: bad endpoints are refused before anything long (an FMU build, a measurement) starts."""
     import zenoh
-
-    from services import bus
+    from stagehil import bus
 
     try:
         return bus.zenoh_config(args.mode, tuple(args.listen), tuple(args.connect)), None
@@ -85,7 +84,7 @@ def _zenoh_config(command: str, args: argparse.Namespace):
 
 def _bad_stage_id(command: str, stage_id: str) -> int | None:
     """Exit code 2 (with the message printed) if ``stage_id`` cannot be used in key expressions."""
-    from services import bus
+    from stagehil import bus
 
     try:
         bus.stage_key(stage_id)
@@ -97,8 +96,7 @@ def _bad_stage_id(command: str, stage_id: str) -> int | None:
 def _cmd_stage_run(args: argparse.Namespace) -> int:
     """``stagehil stage run``: 0 after SIGINT/SIGTERM, 2 bad input (id, endpoint, parameters), 1 failed."""
     import zenoh
-
-    from services.stage.service import serve
+    from stagehil.stage.service import serve
 
     cmd = "stage run"
     if (code := _bad_stage_id(cmd, args.id)) is not None:
@@ -138,12 +136,11 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     import json
 
     import zenoh
-
-    from services.datafile import unwritable_reason
-    from services.measure.campaign import measure_frd, measure_spectra, write_dataset
-    from services.measure.client import StageClient, StageError
-    from services.measure.excitation import default_frd_experiments
-    from services.measure.service import check_design
+    from stagehil.datafile import unwritable_reason
+    from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
+    from stagehil.measure.client import StageClient, StageError
+    from stagehil.measure.excitation import default_frd_experiments
+    from stagehil.measure.service import check_design
 
     cmd = f"measure {args.measure_command}"
     if (code := _bad_stage_id(cmd, args.stage)) is not None:
@@ -200,9 +197,8 @@ def _cmd_measure(args: argparse.Namespace) -> int:
 def _cmd_measure_serve(args: argparse.Namespace) -> int:
     """``stagehil measure serve``: 0 after SIGINT/SIGTERM, 2 bad input (stage id, --data, endpoint)."""
     import zenoh
-
-    from services.datafile import unwritable_reason
-    from services.measure.service import serve
+    from stagehil.datafile import unwritable_reason
+    from stagehil.measure.service import serve
 
     cmd = "measure serve"
     if (code := _bad_stage_id(cmd, args.stage)) is not None:

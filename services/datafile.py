@@ -18,8 +18,7 @@ from typing import TextIO
 
 import numpy as np
 import scipy.io
-
-from services.axes import AXES
+from stagehil.axes import AXES
 
 FORMATS = (".npz", ".mat", ".csv")
 

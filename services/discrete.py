@@ -1,4 +1,4 @@
-"""Discrete-time implementation of a :class:`~services.filters.FilterBank`.
+"""Discrete-time implementation of a :class:`~stagehil.filters.FilterBank`.
 
 Form: per axis, a **parallel** bank of biquads, ``y = x + sum_r H_r(z) x`` with::
 
@@ -32,8 +32,7 @@ from typing import Any
 
 import numpy as np
 import scipy.signal
-
-from services.filters import FilterBank, FrozenMap, _as_freq, _check_axes_seq, _check_axis_name
+from stagehil.filters import FilterBank, FrozenMap, _as_freq, _check_axes_seq, _check_axis_name
 
 FORMAT = "stagehil.discrete_filterbank/1"
 _C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")

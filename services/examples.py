@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 import scipy.signal
-
-from services.axes import AXES
-from services.frd import FRD
-from services.spectra import Spectra
+from stagehil.axes import AXES
+from stagehil.frd import FRD
+from stagehil.spectra import Spectra
 
 EXAMPLE_AXES = ("x", "theta_y")
 MASS_KG = 60.0

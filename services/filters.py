@@ -12,7 +12,7 @@ JSON schema (``FilterBank.to_json`` / ``FilterBank.from_json``)::
 
     {
       "format": "stagehil.filterbank/1",
-      "axes": {                               # axis name (services.axes.AXES) -> resonances, in order
+      "axes": {                               # axis name (stagehil.axes.AXES) -> resonances, in order
         "x": [{"f_hz": 12.5, "zeta": 0.01, "rho1": 3.1, "rho2": 0.02}, ...],
         "z": [...]
       }
@@ -30,8 +30,7 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import numpy as np
-
-from services.axes import AXES
+from stagehil.axes import AXES
 
 FORMAT = "stagehil.filterbank/1"
 _V = TypeVar("_V")

@@ -22,8 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from services.datafile import (
+from stagehil.datafile import (
     DataError,
     FileLayout,
     check_complex_array,

@@ -20,8 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from services.datafile import (
+from stagehil.datafile import (
     DataError,
     FileLayout,
     check_complex_array,
@@ -30,7 +29,7 @@ from services.datafile import (
     load_container,
     save_container,
 )
-from services.frd import FRD
+from stagehil.frd import FRD
 
 LAYOUT = FileLayout("spectra", "outputs", "regions", csv_sep="@", dims="(n_f, n_y, n_e)", cols_are_axes=False)
 
@@ -111,7 +110,7 @@ def pair(frd: FRD, spectra: Spectra) -> np.ndarray:
 
     Refuses: different output names/order, fewer regions than outputs (``n_e < n_y`` makes the
     Moore-Penrose step ill-posed), and a spectra band outside the FRD band. Grid points that match
-    an FRD frequency use the measured value; others are interpolated (see ``services.frd``).
+    an FRD frequency use the measured value; others are interpolated (see ``stagehil.frd``).
     """
     where = f"{spectra.source} vs {frd.source}"
     if spectra.outputs != frd.outputs:

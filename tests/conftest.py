@@ -30,6 +30,6 @@ def _temporary_home():
 @pytest.fixture(scope="session")
 def example():
     """The README's 2-DOF example (FRD, spectra)."""
-    from services.examples import example_data
+    from stagehil.examples import example_data
 
     return example_data()

@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from services.stage.fmu_build import build_fmu
-from services.stage.fmu_driver import FMI2_ERROR, FMI2_OK, StageFmu
+from stagehil.stage.fmu_build import build_fmu
+from stagehil.stage.fmu_driver import FMI2_ERROR, FMI2_OK, StageFmu
 
 __all__ = ["FMI2_ERROR", "FMI2_OK", "StageSim", "disturbances", "stage_fmu", "tone_inputs"]
 

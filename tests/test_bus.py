@@ -11,10 +11,9 @@ import time
 
 import numpy as np
 import pytest
-
-from services import bus
-from services.measure.client import StageError, _complete
-from services.stage.runner import LoopBatch
+from stagehil import bus
+from stagehil.measure.client import StageError, _complete
+from stagehil.stage.runner import LoopBatch
 
 
 def _batch(rows: int, seed: int = 0) -> LoopBatch:
@@ -153,8 +152,7 @@ def test_paced_publisher_drops_and_counts_while_the_network_is_stuck():
     consume, submit still returns; what does not fit the queue is dropped and counted, and the
     sequence numbers show the gap."""
     import zenoh
-
-    from services.stage.service import SignalPublisher
+    from stagehil.stage.service import SignalPublisher
 
     n = 2000
     with zenoh.open(bus.zenoh_config("peer")) as session:
@@ -190,8 +188,7 @@ def test_free_running_publisher_waits_and_loses_nothing():
     """block=True (free-running stage): submit waits while the subscriber is stuck (backpressure),
     nothing is dropped, and the end record arrives after every batch."""
     import zenoh
-
-    from services.stage.service import SignalPublisher
+    from stagehil.stage.service import SignalPublisher
 
     n = 1000
     with zenoh.open(bus.zenoh_config("peer")) as session:
@@ -230,8 +227,7 @@ def test_closing_a_stuck_publisher_is_quiet_and_prompt(caplog):
     """close() with a full queue and the thread stuck in the network: it gives up after its
     timeout, counts what was not delivered, and logs no traceback."""
     import zenoh
-
-    from services.stage.service import SignalPublisher
+    from stagehil.stage.service import SignalPublisher
 
     with zenoh.open(bus.zenoh_config("peer")) as session:
         sub = _StuckSubscriber(session, "stuck")
@@ -245,7 +241,7 @@ def test_closing_a_stuck_publisher_is_quiet_and_prompt(caplog):
             if pub._queue.full():
                 break
         assert pub._queue.full()
-        with caplog.at_level(logging.DEBUG, logger="services.stage.service"):
+        with caplog.at_level(logging.DEBUG, logger="stagehil.stage.service"):
             t0 = time.monotonic()
             pub.close(timeout=0.5)
             elapsed = time.monotonic() - t0
@@ -302,8 +298,7 @@ class _FakeStage:
 
 def test_client_gives_up_when_the_stage_disappears_and_forgets_the_experiment():
     import zenoh
-
-    from services.measure.client import StageClient
+    from stagehil.measure.client import StageClient
 
     with zenoh.open(bus.zenoh_config("peer")) as session:
         stage = _FakeStage(session, "ghost")
@@ -323,8 +318,7 @@ def test_client_gives_up_when_the_stage_disappears_and_forgets_the_experiment():
 
 def test_client_reports_a_stopped_experiment_and_ignores_others_batches():
     import zenoh
-
-    from services.measure.client import StageClient
+    from stagehil.measure.client import StageClient
 
     with zenoh.open(bus.zenoh_config("peer")) as session:
         stage = _FakeStage(session, "fake")

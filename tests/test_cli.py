@@ -12,7 +12,7 @@ import numpy as np
 
 def _run(*args: str, cwd) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
+        [sys.executable, "-m", "stagehil.cli", *args],
         cwd=cwd,
         capture_output=True,
         text=True,
@@ -110,8 +110,8 @@ def test_infeasible_design_exits_nonzero_but_writes_the_result(tmp_path):
 
 def test_filters_export(tmp_path):
     """The designed bank exported for a DSP: JSON coefficients reload to the same discrete response."""
-    from services.discrete import DiscreteFilterBank
-    from services.filters import FilterBank
+    from stagehil.discrete import DiscreteFilterBank
+    from stagehil.filters import FilterBank
 
     _run("example", "--out", str(tmp_path), cwd=tmp_path)
     _run(

@@ -9,8 +9,7 @@ import subprocess
 import sys
 
 import pytest
-
-from services.cli import main
+from stagehil.cli import main
 
 BAD_ENDPOINT = "127.0.0.1:7447"  # without tcp/
 
@@ -41,7 +40,7 @@ def test_bad_endpoint_is_a_message_and_exit_2(capsys, tmp_path, argv):
 
 def test_bad_endpoint_through_the_console_script_has_no_traceback():
     res = subprocess.run(
-        [sys.executable, "-m", "services.cli", "stage", "run", "--id", "s1", "--listen", BAD_ENDPOINT],
+        [sys.executable, "-m", "stagehil.cli", "stage", "run", "--id", "s1", "--listen", BAD_ENDPOINT],
         capture_output=True,
         text=True,
         timeout=60,
@@ -147,13 +146,13 @@ class _FakeResult:
 @pytest.fixture
 def alive(monkeypatch):
     """The stage counts as alive at once (nothing is sent to it: the campaign is faked)."""
-    from services.measure.client import StageClient
+    from stagehil.measure.client import StageClient
 
     monkeypatch.setattr(StageClient, "wait_alive", lambda self, timeout_s=0: None)
 
 
 def test_estimation_failure_is_a_message_and_exit_1(capsys, tmp_path, monkeypatch, alive):
-    import services.measure.campaign as campaign
+    import stagehil.measure.campaign as campaign
 
     def ill_conditioned(*args, **kwargs):
         raise ValueError("estimate_frd: U is ill-conditioned at 3.2 Hz (cond 1e17)")
@@ -168,7 +167,7 @@ def test_estimation_failure_is_a_message_and_exit_1(capsys, tmp_path, monkeypatc
 
 
 def test_write_failure_is_a_message_and_exit_1(capsys, tmp_path, monkeypatch, alive, example):
-    import services.measure.campaign as campaign
+    import stagehil.measure.campaign as campaign
 
     def full_disk(*args, **kwargs):
         raise OSError(28, "No space left on device")
@@ -180,7 +179,7 @@ def test_write_failure_is_a_message_and_exit_1(capsys, tmp_path, monkeypatch, al
 
 
 def test_non_finite_sidecar_values_are_written_as_null(capsys, tmp_path, monkeypatch, alive, example):
-    import services.measure.campaign as campaign
+    import stagehil.measure.campaign as campaign
 
     sidecar = {"kind": "frd", "median_relative_std": float("nan"), "band_hz": [0.1, float("inf")]}
     monkeypatch.setattr(campaign, "measure_frd", lambda *a, **k: _FakeResult(example[0], sidecar))

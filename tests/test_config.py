@@ -5,8 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-
-from services.design.config import AxisConfig, ConfigError, DesignConfig, config_from_dict, load_config
+from stagehil.design.config import AxisConfig, ConfigError, DesignConfig, config_from_dict, load_config
 
 AXIS = {"x": {"resonances_hz": [3.0]}}
 

@@ -7,15 +7,14 @@ import math
 import numpy as np
 import pytest
 import scipy.signal
-
-from services.axes import AXES
-from services.stage.controller import (
+from stagehil.axes import AXES
+from stagehil.stage.controller import (
     ControllerTuning,
     design_controller,
     feedforward_wrench,
     siso_margins,
 )
-from services.stage.model import (
+from stagehil.stage.model import (
     closed_loop_matrix,
     load_stage_params,
     mass_matrix,

@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.io
-
-from services.datafile import DataError
-from services.frd import FRD, interpolate_response
-from services.spectra import Spectra, pair
+from stagehil.datafile import DataError
+from stagehil.frd import FRD, interpolate_response
+from stagehil.spectra import Spectra, pair
 
 AX2 = ("x", "theta_y")
 

@@ -9,14 +9,13 @@ import tomllib
 
 import numpy as np
 import pytest
-
-from services.design.ccp import _solve_step
-from services.design.config import AxisConfig, ConfigError, DesignConfig, config_from_dict
-from services.design.engine import design, prepare
-from services.design.metrics import scaling
-from services.design.reference import reference_step
-from services.examples import EXAMPLE_CONFIG, PEAKS_HZ, synthetic_data, two_dof_model
-from services.frd import FRD
+from stagehil.design.ccp import _solve_step
+from stagehil.design.config import AxisConfig, ConfigError, DesignConfig, config_from_dict
+from stagehil.design.engine import design, prepare
+from stagehil.design.metrics import scaling
+from stagehil.design.reference import reference_step
+from stagehil.examples import EXAMPLE_CONFIG, PEAKS_HZ, synthetic_data, two_dof_model
+from stagehil.frd import FRD
 
 
 @pytest.fixture(scope="module")
@@ -255,7 +254,7 @@ def test_coarse_frd_grid_is_densified_at_the_filter_peaks(example, config):
 def test_unstable_certificate_falls_back_to_no_filter(example, config, monkeypatch):
     """If no iterate passes the MIMO certificate the design fails and returns no filter, never an
     uncertified bank (here the certificate is made to reject every non-trivial bank)."""
-    from services.design import engine
+    from stagehil.design import engine
 
     real = engine.certify_bank
 
@@ -283,7 +282,7 @@ def test_too_many_auto_resonances_names_the_axis(example, config):
 def test_low_frequency_extension_agrees_with_data_that_reaches_dc(example, result):
     """Certificates from an FRD starting at 0.5 Hz (extrapolated below, T ~ I there) equal those from
     the same loop measured down to 1 mHz, for stable and destabilizing scalings of the filters."""
-    from services.design.engine import certify_bank, low_frequency_extension
+    from stagehil.design.engine import certify_bank, low_frequency_extension
 
     model = two_dof_model()
     short = np.logspace(np.log10(0.5), np.log10(3000.0), 2000)

@@ -12,16 +12,15 @@ import subprocess
 import numpy as np
 import pytest
 import scipy.signal as ss
-
-from services.axes import AXES
-from services.discrete import (
+from stagehil.axes import AXES
+from stagehil.discrete import (
     FORMAT,
     DiscreteFilterBank,
     FilterRunner,
     discretize,
     max_relative_deviation,
 )
-from services.filters import FilterBank, Resonance, axis_response
+from stagehil.filters import FilterBank, Resonance, axis_response
 
 FS = 5000.0
 

@@ -1,4 +1,4 @@
-"""Multisine excitation design (services.measure.excitation)."""
+"""Multisine excitation design (stagehil.measure.excitation)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,8 @@ import math
 
 import numpy as np
 import pytest
-
-from services.axes import AXES
-from services.measure.excitation import (
+from stagehil.axes import AXES
+from stagehil.measure.excitation import (
     MULTISINE_FORMAT,
     MultisineSpec,
     amplitude_profile,

@@ -9,9 +9,8 @@ import pickle
 
 import numpy as np
 import pytest
-
-from services.axes import AXES
-from services.filters import FORMAT, FilterBank, Resonance, axis_response, resonant_basis
+from stagehil.axes import AXES
+from stagehil.filters import FORMAT, FilterBank, Resonance, axis_response, resonant_basis
 
 
 def _direct(f_hz: float, resonances) -> complex:

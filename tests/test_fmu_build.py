@@ -10,9 +10,8 @@ from pathlib import Path
 
 import pytest
 from fmpy import read_model_description
-
-from services.cli import main as cli_main
-from services.stage.fmu_build import (
+from stagehil.cli import main as cli_main
+from stagehil.stage.fmu_build import (
     build_fmu,
     build_hash,
     cache_root,
@@ -20,7 +19,7 @@ from services.stage.fmu_build import (
     fmu_variables,
     generate_header,
 )
-from services.stage.model import default_params_path, load_stage_params
+from stagehil.stage.model import default_params_path, load_stage_params
 
 try:
     from tests.fmu_fixtures import stage_fmu

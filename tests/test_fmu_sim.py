@@ -13,9 +13,8 @@ import scipy.signal
 from fmpy import simulate_fmu
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
-
-from services.stage.fmu_build import fmi2_platform
-from services.stage.model import (
+from stagehil.stage.fmu_build import fmi2_platform
+from stagehil.stage.model import (
     disturbance_wrench,
     load_stage_params,
     plant_state_space,
@@ -149,7 +148,7 @@ def test_sensor_noise_is_white_with_configured_level(stage_fmu, tmp_path):
 
 
 def test_generated_disturbance_matches_python_reference(stage_fmu, tmp_path):
-    """All sources on, stage moving: the FMU's d equals services.stage.model.disturbance_wrench."""
+    """All sources on, stage moving: the FMU's d equals stagehil.stage.model.disturbance_wrench."""
     seed = 21
     real = {"pos0[1]": -0.9, "pos0[2]": -0.2, "vel0[1]": 0.5, "vel0[2]": 0.01, "dist_scale": 1.7}
     with StageSim(stage_fmu, tmp_path, real=real, integer={"seed": seed}, start_time=3.0) as sim:

@@ -7,10 +7,9 @@ import math
 
 import numpy as np
 import pytest
-
-from services.axes import AXES
-from services.design.initial import initial_filters, stable_resonant_mode
-from services.filters import Resonance, axis_response
+from stagehil.axes import AXES
+from stagehil.design.initial import initial_filters, stable_resonant_mode
+from stagehil.filters import Resonance, axis_response
 
 
 def _random_loop(rng: np.random.Generator) -> complex:

@@ -1,4 +1,4 @@
-"""Closed-loop FRD estimation on a simulated discrete-time 3-axis loop (services.measure.frd).
+"""Closed-loop FRD estimation on a simulated discrete-time 3-axis loop (stagehil.measure.frd).
 
 The loop mirrors the stage's signal flow at 1 kHz: ``u_G = exc + F(e)`` with ``F = I``,
 ``e = r - y`` (``r = 0``), ``u_c = C(u_G)``, ``y = P(u_c) + d``: a coupled 3-axis rigid body with
@@ -14,15 +14,14 @@ import numpy as np
 import pytest
 import scipy.linalg
 import scipy.signal
-
-from services.measure.excitation import (
+from stagehil.measure.excitation import (
     MultisineSpec,
     amplitude_profile,
     line_grid,
     orthogonal_experiments,
     random_phases,
 )
-from services.measure.frd import estimate_frd, period_spectra
+from stagehil.measure.frd import estimate_frd, period_spectra
 
 FS = 1000.0
 N = 500  # f0 = 2 Hz

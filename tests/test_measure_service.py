@@ -13,19 +13,18 @@ import time
 
 import numpy as np
 import pytest
+from stagehil import bus
+from stagehil.design.config import AxisConfig, DesignConfig
+from stagehil.design.engine import design
+from stagehil.design.metrics import fro_integral, scaling
+from stagehil.frd import FRD
+from stagehil.measure import service as measure_service
+from stagehil.measure.client import StageError
+from stagehil.measure.service import Job, MeasureService, json_safe
+from stagehil.spectra import Spectra
+from stagehil.stage.controller import design_controller
+from stagehil.stage.model import load_stage_params, sampled_open_loop
 from zenoh_helpers import client_session, free_port, query, start_service, stop_service, wait_alive
-
-from services import bus
-from services.design.config import AxisConfig, DesignConfig
-from services.design.engine import design
-from services.design.metrics import fro_integral, scaling
-from services.frd import FRD
-from services.measure import service as measure_service
-from services.measure.client import StageError
-from services.measure.service import Job, MeasureService, json_safe
-from services.spectra import Spectra
-from services.stage.controller import design_controller
-from services.stage.model import load_stage_params, sampled_open_loop
 
 STAGE = "m1"
 
@@ -171,7 +170,7 @@ def test_measure_cli_against_the_running_stage(rig, tmp_path):
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "stagehil.cli",
             "measure",
             "spectra",
             "--stage",
@@ -192,7 +191,7 @@ def test_measure_cli_against_the_running_stage(rig, tmp_path):
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "stagehil.cli",
             "measure",
             "frd",
             "--stage",
@@ -369,7 +368,7 @@ def test_measure_cli_checks_its_output_before_measuring(rig, tmp_path):
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "stagehil.cli",
             "measure",
             "frd",
             "--stage",

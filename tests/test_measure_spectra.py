@@ -1,4 +1,4 @@
-"""Scan error spectra (services.measure.spectra): scaling, Parseval, windows, errors."""
+"""Scan error spectra (stagehil.measure.spectra): scaling, Parseval, windows, errors."""
 
 from __future__ import annotations
 
@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import scipy.integrate
 import scipy.signal
-
-from services.axes import AXES
-from services.bus import PHASES
-from services.design.metrics import rms_from_spectra
-from services.measure.spectra import cell_widths, design_grid, scan_spectra, scan_windows, window_spectrum
+from stagehil.axes import AXES
+from stagehil.bus import PHASES
+from stagehil.design.metrics import rms_from_spectra
+from stagehil.measure.spectra import cell_widths, design_grid, scan_spectra, scan_windows, window_spectrum
 
 FS = 5000.0
 

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from services.design import metrics
+from stagehil.design import metrics
 
 RNG = np.random.default_rng(3)
 N_F, N, N_E = 30, 3, 5

@@ -8,19 +8,18 @@ import time
 
 import numpy as np
 import pytest
-
-from services.discrete import FilterRunner, discretize
-from services.filters import FilterBank, Resonance
-from services.stage.controller import design_controller, feedforward_wrench
-from services.stage.fmu_driver import FmuError, StageFmu
-from services.stage.model import (
+from stagehil.discrete import FilterRunner, discretize
+from stagehil.filters import FilterBank, Resonance
+from stagehil.stage.controller import design_controller, feedforward_wrench
+from stagehil.stage.fmu_driver import FmuError, StageFmu
+from stagehil.stage.model import (
     closed_loop_matrix,
     load_stage_params,
     plant_discrete,
     sampled_open_loop,
 )
-from services.stage.runner import LoopBatch, StageLoop, filter_state_space
-from services.stage.trajectory import Plan, hold_plan, region_windows, scan_plan
+from stagehil.stage.runner import LoopBatch, StageLoop, filter_state_space
+from stagehil.stage.trajectory import Plan, hold_plan, region_windows, scan_plan
 
 try:
     from tests.fmu_fixtures import stage_fmu
@@ -47,7 +46,7 @@ def _peak_filter(f_hz: float, gain: float, zeta: float = 0.05) -> Resonance:
 
 @pytest.mark.parametrize("rate", [5000.0, 10000.0])
 def test_model_open_loop_matches_sine_injection(stage_fmu, tmp_path, rate):
-    """G(e^{jwT}) of services.stage.model == G measured in the closed loop (6 experiments, Y U^-1), 1 %."""
+    """G(e^{jwT}) of stagehil.stage.model == G measured in the closed loop (6 experiments, Y U^-1), 1 %."""
     freqs = np.array([3.0, 10.0, 47.0, 150.0])
     settle, measure = 1.0, 1.0  # slowest closed-loop pole ~0.09 s: transients < 1e-4 after 1 s
     n0, n1 = round(settle * rate), round(measure * rate)  # whole periods of every tone in the window

@@ -16,8 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
-
-from services.design.stability import (
+from stagehil.design.stability import (
     StabilityCertificate,
     certify,
     certify_many,

@@ -8,9 +8,8 @@ import tomllib
 import numpy as np
 import pytest
 import scipy.signal
-
-from services.axes import AXES
-from services.stage.model import (
+from stagehil.axes import AXES
+from stagehil.stage.model import (
     cable_force,
     default_params_path,
     disturbance_wrench,

@@ -9,6 +9,10 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from stagehil import bus
+from stagehil.axes import AXES
+from stagehil.measure.client import StageClient, StageError
+from stagehil.stage.model import load_stage_params
 from zenoh_helpers import (
     BatchCollector,
     client_session,
@@ -18,11 +22,6 @@ from zenoh_helpers import (
     stop_service,
     wait_alive,
 )
-
-from services import bus
-from services.axes import AXES
-from services.measure.client import StageClient, StageError
-from services.stage.model import load_stage_params
 
 CONSTANT = bus.PHASES.index("constant")
 
@@ -245,12 +244,12 @@ def test_a_free_running_stage_waits_for_a_slow_subscriber(stage):
 def _model_design(status_rate: float, K: float, zeta: float = 0.01) -> dict:
     """A design result for this stage from its exact sampled model: stable resonant modes on z at
     the floor-vibration lines, certified from the model's FRD (the stage then checks it again)."""
-    from services.design.config import AxisConfig, DesignConfig
-    from services.design.engine import initial_bank
-    from services.design.stability import certify
-    from services.frd import FRD
-    from services.stage.controller import design_controller
-    from services.stage.model import sampled_open_loop
+    from stagehil.design.config import AxisConfig, DesignConfig
+    from stagehil.design.engine import initial_bank
+    from stagehil.design.stability import certify
+    from stagehil.frd import FRD
+    from stagehil.stage.controller import design_controller
+    from stagehil.stage.model import sampled_open_loop
 
     params = load_stage_params()
     freq = np.logspace(-1, np.log10(0.45 * status_rate), 3000)
@@ -330,8 +329,8 @@ def test_sigterm_during_a_scan_stops_within_five_seconds(tmp_path):
 def test_an_fmu_failure_is_reported_and_refuses_further_experiments():
     """In-process, a real StageLoop whose FMU is terminated under it: the next experiment fails
     with the FMU's error, the client hears it at once, and the stage refuses new experiments."""
-    from services.stage.runner import StageLoop
-    from services.stage.service import StageService
+    from stagehil.stage.runner import StageLoop
+    from stagehil.stage.service import StageService
 
     with (
         StageLoop(rate_hz=5000.0, noise=False) as loop,

@@ -6,10 +6,9 @@ import itertools
 
 import numpy as np
 import pytest
-
-from services.bus import PHASES
-from services.stage.model import load_stage_params
-from services.stage.trajectory import (
+from stagehil.bus import PHASES
+from stagehil.stage.model import load_stage_params
+from stagehil.stage.trajectory import (
     Plan,
     ScanProfile,
     hold_plan,

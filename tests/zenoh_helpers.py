@@ -13,8 +13,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import zenoh
-
-from services import bus
+from stagehil import bus
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,10 +31,10 @@ def client_session(*ports: int) -> zenoh.Session:
 
 
 def start_service(*args: str, log_path: Path) -> subprocess.Popen:
-    """``python -m services.cli <args>`` as a separate process (its output to ``log_path``)."""
+    """``python -m stagehil.cli <args>`` as a separate process (its output to ``log_path``)."""
     log = open(log_path, "w")  # noqa: SIM115 - the process owns it until it exits
     return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", *args],
+        [sys.executable, "-m", "stagehil.cli", *args],
         cwd=REPO,
         stdout=log,
         stderr=subprocess.STDOUT,

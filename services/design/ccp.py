@@ -2,7 +2,7 @@
 procedure (CCP), each step a linear program (plus cones for the optional lower bound).
 
 Decision variables: the numerator coefficients ``rho`` of every designed axis, stacked axis after
-axis as ``[rho1_1, rho2_1, rho1_2, ...]`` (``services.filters`` ordering). With ``phi_j`` the
+axis as ``[rho1_1, rho2_1, rho1_2, ...]`` (``stagehil.filters`` ordering). With ``phi_j`` the
 resonant basis of axis ``j``, ``F_j = 1 + phi_j @ rho_j``, and on the objective grid
 
     X(rho) = D^+ (I + G F(rho)) W = X0 + A1 * (F(rho) - 1)      (column j scaled by F_j - 1)
@@ -35,8 +35,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from services.design.lp import ConeBlock, RowBlock, SubproblemError, WorkingSet, solve_subproblem
+from stagehil.design.lp import ConeBlock, RowBlock, SubproblemError, WorkingSet, solve_subproblem
 
 _BOX = 1e4  # |rho_scaled| bound: keeps a working-set LP bounded; far outside any useful filter
 _MARGIN = 1e-7  # strict margin on normalized linear rows, so solver tolerance never violates them

@@ -8,13 +8,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-
-from services.datafile import DataError, unwritable_reason, write_json_atomic
-from services.design.ccp import Iterate
-from services.design.config import ConfigError, load_config
-from services.design.engine import design
-from services.frd import FRD
-from services.spectra import Spectra
+from stagehil.datafile import DataError, unwritable_reason, write_json_atomic
+from stagehil.design.ccp import Iterate
+from stagehil.design.config import ConfigError, load_config
+from stagehil.design.engine import design
+from stagehil.frd import FRD
+from stagehil.spectra import Spectra
 
 
 def _progress(it: Iterate) -> None:
@@ -83,8 +82,8 @@ def run_export(
 
     ``sample_rate_hz`` in Hz; ``band_hz`` (Hz) where the discrete/continuous deviation is reported.
     Refuses (exit 2) a bank whose certificate is not ``stable`` or a band above Nyquist."""
-    from services.discrete import discretize, max_relative_deviation
-    from services.filters import FilterBank
+    from stagehil.discrete import discretize, max_relative_deviation
+    from stagehil.filters import FilterBank
 
     where = f"stagehil filters export: error: {design_path}"
     lo, hi = band_hz

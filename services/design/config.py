@@ -26,8 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.axes import AXES
-from services.design.metrics import SCALINGS
+from stagehil.axes import AXES
+from stagehil.design.metrics import SCALINGS
 
 OBJECTIVES = ("frobenius", "row-l1")
 

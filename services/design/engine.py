@@ -13,9 +13,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from services.datafile import DataError
-from services.design.ccp import (
+from stagehil.datafile import DataError
+from stagehil.design.ccp import (
     CCPResult,
     DesignedAxis,
     DesignProblem,
@@ -25,14 +24,14 @@ from services.design.ccp import (
     run_ccp,
     sensitivity_weights,
 )
-from services.design.config import DesignConfig
-from services.design.initial import initial_filters
-from services.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
-from services.design.resonances import inverse_disturbance_spectrum, select_resonances
-from services.design.stability import StabilityCertificate, certify
-from services.filters import FilterBank, Resonance, resonant_basis
-from services.frd import FRD, interpolate_response
-from services.spectra import Spectra, pair
+from stagehil.design.config import DesignConfig
+from stagehil.design.initial import initial_filters
+from stagehil.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
+from stagehil.design.resonances import inverse_disturbance_spectrum, select_resonances
+from stagehil.design.stability import StabilityCertificate, certify
+from stagehil.filters import FilterBank, Resonance, resonant_basis
+from stagehil.frd import FRD, interpolate_response
+from stagehil.spectra import Spectra, pair
 
 RESULT_FORMAT = "stagehil.design/1"
 

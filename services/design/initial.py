@@ -31,9 +31,8 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-
-from services.filters import FilterBank, Resonance, _check_axes_seq
-from services.frd import interpolate_response
+from stagehil.filters import FilterBank, Resonance, _check_axes_seq
+from stagehil.frd import interpolate_response
 
 
 def _check_positive(name: str, v: Any) -> float:
@@ -83,7 +82,7 @@ def initial_filters(
     ``freq_hz`` (n_f,) strictly increasing [Hz]; ``G`` (n_f, n, n) open-loop FRD on it, rows/columns in
     ``axes`` order; ``resonances_hz`` axis -> centre frequencies [Hz]; ``zeta``, ``K`` shared by every mode.
     ``G_kk(j w_r)`` is ``G_at(f_r)[k, k]`` if ``G_at`` (f_hz -> (n, n) complex) is given, else the FRD
-    interpolated as ``services.frd.interpolate_response`` does (exact on grid points);
+    interpolated as ``stagehil.frd.interpolate_response`` does (exact on grid points);
     f_r outside ``[freq_hz[0], freq_hz[-1]]`` is then a ValueError naming the axis.
 
     Each mode is designed independently from the SISO loop ``G_kk`` (as in the paper), so

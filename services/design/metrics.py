@@ -1,7 +1,7 @@
 """Disturbance estimate, predicted errors and the evaluation metrics of the papers (pure functions).
 
 Shapes: ``G`` (n_f, n, n) open loop, ``F`` (n_f, n) diagonal filter values (None = identity),
-``E0``/``D``/``E`` (n_f, n, n_e) line-amplitude spectra (see ``services.spectra``), ``w`` (n,)
+``E0``/``D``/``E`` (n_f, n, n_e) line-amplitude spectra (see ``stagehil.spectra``), ``w`` (n,)
 the diagonal of the scaling matrix ``W``.
 """
 

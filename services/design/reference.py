@@ -2,7 +2,7 @@
 
 Written directly from the papers' equations (complex affine expressions, no scaling, no working
 set), it is slow by design: the tests use it to check that the working-set Clarabel solver of
-``services.design.lp`` reaches the same optimum, and ``benchmarks/bench_design.py`` uses it as
+``stagehil.design.lp`` reaches the same optimum, and ``benchmarks/bench_design.py`` uses it as
 the "rebuild the cvxpy problem every iteration" baseline. Both objectives and the optional
 lower-bound cones are covered.
 """
@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import cvxpy as cp
 import numpy as np
-
-from services.design.ccp import DesignProblem
+from stagehil.design.ccp import DesignProblem
 
 
 def _X_columns(problem: DesignProblem, rho: cp.Variable) -> list:

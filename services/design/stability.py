@@ -27,8 +27,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-
-from services.axes import AXES
+from stagehil.axes import AXES
 
 __all__ = [
     "StabilityCertificate",

@@ -14,17 +14,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from stagehil.axes import AXES
+from stagehil.datafile import write_json_atomic
+from stagehil.frd import FRD
+from stagehil.measure.client import StageClient, StageError, experiment_name
+from stagehil.measure.excitation import MultisineSpec
+from stagehil.measure.frd import FRDEstimate, estimate_frd
+from stagehil.measure.spectra import scan_spectra
+from stagehil.spectra import Spectra
 
-from services.axes import AXES
-from services.datafile import write_json_atomic
-from services.frd import FRD
-from services.measure.client import StageClient, StageError, experiment_name
-from services.measure.excitation import MultisineSpec
-from services.measure.frd import FRDEstimate, estimate_frd
-from services.measure.spectra import scan_spectra
-from services.spectra import Spectra
-
-SCAN_DETREND = "linear"  # see services.measure.spectra: the quasi-static trend is not the filters' job
+SCAN_DETREND = "linear"  # see stagehil.measure.spectra: the quasi-static trend is not the filters' job
 
 
 @dataclass(frozen=True)

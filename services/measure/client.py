@@ -22,8 +22,7 @@ import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from services import bus
+from stagehil import bus
 
 
 def experiment_name(kind: str) -> str:

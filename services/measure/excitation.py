@@ -8,7 +8,7 @@ Input ``i`` of an experiment is
 with integer DFT bins ``0 < k_l < N / 2`` (frequency ``k_l f0``), so every whole period is
 leakage-free. ``a`` is the *line amplitude* (peak of each cosine, signal units, README convention:
 the RMS of input ``i`` is ``sqrt(0.5 sum_l a[i, l]^2)``) and ``a e^{j phi}`` is the line phasor
-that ``services.measure.frd.period_spectra`` returns for the signal itself.
+that ``stagehil.measure.frd.period_spectra`` returns for the signal itself.
 
 MIMO. With ``n_u`` inputs, ``n_u`` experiments are run; experiment ``j`` excites input ``i`` with
 ``T[i, j] * a[i] e^{j phi[i]}`` where ``T`` (n_u x n_u) is a DFT (``T[i, j] = exp(-2 pi j i j / n_u)``)
@@ -35,8 +35,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-
-from services.axes import AXES
+from stagehil.axes import AXES
 
 MULTISINE_FORMAT = "stagehil.multisine/1"
 _JSON_KEYS = (

@@ -37,10 +37,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from services.axes import AXES
-from services.frd import FRD
-from services.measure.excitation import MultisineSpec
+from stagehil.axes import AXES
+from stagehil.frd import FRD
+from stagehil.measure.excitation import MultisineSpec
 
 # A per-line input matrix with a larger condition number is refused (the inputs are not
 # independently excited there: the estimate would amplify noise by this factor).

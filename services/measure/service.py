@@ -30,11 +30,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services import bus
-from services.datafile import json_safe
-from services.measure.campaign import measure_frd, measure_spectra, write_dataset
-from services.measure.client import StageClient
-from services.measure.excitation import default_frd_experiments
+from stagehil import bus
+from stagehil.datafile import json_safe
+from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
+from stagehil.measure.client import StageClient
+from stagehil.measure.excitation import default_frd_experiments
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")

@@ -34,10 +34,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import scipy.signal
-
-from services.axes import AXES
-from services.bus import PHASES
-from services.spectra import Spectra
+from stagehil.axes import AXES
+from stagehil.bus import PHASES
+from stagehil.spectra import Spectra
 
 DESIGN_BAND_HZ = (1.0, 20.0)
 DESIGN_LINES = 1000
@@ -201,7 +200,7 @@ def scan_spectra(
     """Error spectra of a scan: ``(Spectra (n_f, n_y, n_e), rms_time (n_y, n_e))``.
 
     ``t`` (n,) s, ``error`` (n, n_y) in error units, ``region`` (n,) 0 / 1..n_regions, ``phase`` (n,)
-    index into ``services.bus.PHASES``; windows from :func:`scan_windows`, regions named
+    index into ``stagehil.bus.PHASES``; windows from :func:`scan_windows`, regions named
     ``"r1" .. "r<n_regions>"``. Spectra by :func:`window_spectrum` on ``freq_hz`` (default
     :func:`design_grid`: 1000 lines on 1-20 Hz); ``rms_time`` is the time-domain RMS of each window
     (after the same detrending).

@@ -32,9 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 import scipy.signal
-
-from services.axes import AXES
-from services.stage.model import N_AXES, StageParams, mass_matrix, sampled_open_loop
+from stagehil.axes import AXES
+from stagehil.stage.model import N_AXES, StageParams, mass_matrix, sampled_open_loop
 
 DEFAULT_BANDWIDTH_HZ = (30.0, 25.0, 20.0, 35.0, 30.0, 30.0)
 
@@ -142,7 +141,7 @@ class Controller:
 
     @property
     def axes(self) -> tuple[str, ...]:
-        """Axis names, in order (always ``services.axes.AXES``)."""
+        """Axis names, in order (always ``stagehil.axes.AXES``)."""
         return AXES
 
     def response(self, freq_hz: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -293,7 +292,7 @@ def siso_margins(
     params: StageParams, controller: Controller, freq_hz: np.ndarray | None = None
 ) -> dict[str, LoopMargins]:
     """Per-axis margins of the diagonal loops ``L_kk`` of the exact sampled open loop (see
-    :func:`services.stage.model.sampled_open_loop`). ``freq_hz``: evaluation grid (default 1 Hz ..
+    :func:`stagehil.stage.model.sampled_open_loop`). ``freq_hz``: evaluation grid (default 1 Hz ..
     0.45 rate_hz, 20000 log-spaced points). The phase margin is the smallest over all unity crossings."""
     if freq_hz is None:
         freq_hz = np.geomspace(1.0, 0.45 * controller.rate_hz, 20000)

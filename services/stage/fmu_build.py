@@ -20,8 +20,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.axes import AXES
-from services.stage.model import StageParams, default_params_path, load_stage_params, stage_fmu_dir
+from stagehil.axes import AXES
+from stagehil.stage.model import StageParams, default_params_path, load_stage_params, stage_fmu_dir
 
 MODEL_IDENTIFIER = "stage"
 CFLAGS = (
@@ -229,7 +229,7 @@ def generate_model_description(params: StageParams, guid: str, version: str) -> 
             "modelName": "stagehil_stage",
             "guid": guid,
             "description": "6-DOF FPD scan stage: rigid body + flexible modes, exact ZOH, disturbances",
-            "generationTool": "stagehil services.stage.fmu_build",
+            "generationTool": "stagehil stagehil.stage.fmu_build",
             "version": version,
             "variableNamingConvention": "structured",
             "numberOfEventIndicators": "0",

@@ -1,9 +1,9 @@
 """Reference model of the simulated 6-DOF scan stage, read from ``stage_fmu/stage.toml``.
 
-The same file feeds the FMU (``services.stage.fmu_build``); this module is the independent Python
+The same file feeds the FMU (``stagehil.stage.fmu_build``); this module is the independent Python
 truth the FMU and the measurement service are checked against.
 
-Plant (axis order ``services.axes.AXES``, SI units: m, rad, N, N·m)::
+Plant (axis order ``stagehil.axes.AXES``, SI units: m, rad, N, N·m)::
 
     M qdd = w,   w = allocation @ F + Fd + d                      applied wrench at the POC
     etadd_k + 2 zeta_k omega_k etad_k + omega_k^2 eta_k = input_k . w
@@ -18,6 +18,7 @@ State vector (n = 12 + 2 n_modes)::
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import tomllib
 from dataclasses import dataclass
@@ -26,8 +27,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import scipy.linalg
-
-from services.axes import AXES
+from stagehil.axes import AXES
 
 N_AXES = len(AXES)
 
@@ -37,8 +37,12 @@ _AXIS_TO_BODY = (0, 1, 5, 2, 3, 4)
 
 
 def stage_fmu_dir() -> Path:
-    """Directory holding ``stage.toml``, the C source and the vendored FMI headers."""
-    return Path(__file__).resolve().parents[2] / "stage_fmu"
+    """Directory of the installed data package ``stagehil.stage_fmu``: ``stage.toml``, the C source
+    and the vendored FMI headers (found with :mod:`importlib.resources`, so it works from a wheel)."""
+    root = importlib.resources.files("stagehil.stage_fmu")
+    if not isinstance(root, Path):  # a zipped install: gcc needs real files
+        raise RuntimeError(f"stagehil.stage_fmu is not on the file system ({root!r}); install unzipped")
+    return root
 
 
 def default_params_path() -> Path:
@@ -536,10 +540,10 @@ def sampled_open_loop(
     params: StageParams, freq_hz: np.ndarray, rate_hz: float, controller: _DiscreteController
 ) -> np.ndarray:
     """Exact sampled open loop ``G(e^{jwT}) = P(e^{jwT}) C(e^{jwT})`` (n_f, 6, 6) complex, from the input
-    of G (``u_G``, error units) to the measured y, for the timing of ``services.stage.runner``: the
+    of G (``u_G``, error units) to the measured y, for the timing of ``stagehil.stage.runner``: the
     command computed from ``y_k`` is applied over ``[t_k, t_k+1)`` by the zero-order hold.
 
-    ``controller``: a discrete controller at ``rate_hz`` (``services.stage.controller.Controller``) whose
+    ``controller``: a discrete controller at ``rate_hz`` (``stagehil.stage.controller.Controller``) whose
     ``response`` gives the (n_f, 6) diagonal. ``freq_hz`` (n_f,) in Hz, non-zero.
     """
     if abs(float(controller.rate_hz) - float(rate_hz)) > 1e-9 * float(rate_hz):

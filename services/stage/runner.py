@@ -11,7 +11,7 @@ Per sample ``k`` (stage time ``t_k = k T``, ``T = 1 / rate_hz``)::
     fmi2SetReal(F = F_k); fmi2DoStep(t_k, T)            held over [t_k, t_k+1) (ZOH), gives y_k+1
 
 Timing convention: no extra computation delay; the command computed from ``y_k`` is applied over
-``[t_k, t_k+1)`` by the FMU's zero-order hold. ``services.stage.model.sampled_open_loop`` is exact for
+``[t_k, t_k+1)`` by the FMU's zero-order hold. ``stagehil.stage.model.sampled_open_loop`` is exact for
 this timing (``G = P C`` from ``u_G`` to ``y``, ``P`` the ZOH-sampled plant).
 
 Implementation: filter slot and controller form one discrete state space; a sample is a single
@@ -35,15 +35,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from services.axes import AXES
-from services.discrete import DiscreteFilterBank, discretize
-from services.filters import FilterBank
-from services.stage.controller import Controller, ControllerTuning, design_controller, feedforward_wrench
-from services.stage.fmu_build import build_fmu
-from services.stage.fmu_driver import FMI2_OK, FmuError, StageFmu
-from services.stage.model import N_AXES, StageParams, load_stage_params
-from services.stage.trajectory import Plan
+from stagehil.axes import AXES
+from stagehil.discrete import DiscreteFilterBank, discretize
+from stagehil.filters import FilterBank
+from stagehil.stage.controller import Controller, ControllerTuning, design_controller, feedforward_wrench
+from stagehil.stage.fmu_build import build_fmu
+from stagehil.stage.fmu_driver import FMI2_OK, FmuError, StageFmu
+from stagehil.stage.model import N_AXES, StageParams, load_stage_params
+from stagehil.stage.trajectory import Plan
 
 __all__ = ["FmuError", "LoopBatch", "RunStats", "StageLoop", "filter_state_space"]
 
@@ -182,7 +181,7 @@ class StageLoop:
 
     def install_filter(self, bank: FilterBank | DiscreteFilterBank | None) -> None:
         """Install a resonant filter bank in the slot (a continuous bank is discretized at ``rate_hz``
-        by ``services.discrete.discretize``); ``None`` = identity. The filter starts from zero state;
+        by ``stagehil.discrete.discretize``); ``None`` = identity. The filter starts from zero state;
         the controller state is kept."""
         if isinstance(bank, FilterBank):
             bank = discretize(bank, self.rate_hz)

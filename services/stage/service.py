@@ -1,6 +1,6 @@
 """The stage service: the HIL loop (``StageLoop``) behind Zenoh.
 
-- publishes signal batches on ``stagehil/stage/<id>/signals`` (``services.bus`` encoding) from a
+- publishes signal batches on ``stagehil/stage/<id>/signals`` (``stagehil.bus`` encoding) from a
   bounded queue on its own thread. Free-running, a full queue (a slow subscriber) makes the loop
   wait: the simulation slows to the network's pace and nothing is lost. Paced (real time), the
   loop never waits for the network: the batch is dropped and counted, and ``seq`` shows the gap;
@@ -27,15 +27,14 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from services import bus
-from services.axes import AXES
-from services.discrete import discretize
-from services.filters import FilterBank
-from services.measure.excitation import MultisineSpec
-from services.stage.model import closed_loop_matrix
-from services.stage.runner import FmuError, LoopBatch, RunStats, StageLoop, filter_state_space
-from services.stage.trajectory import Plan, disturbance_period_s, hold_plan, synchronized_scan_plan
+from stagehil import bus
+from stagehil.axes import AXES
+from stagehil.discrete import discretize
+from stagehil.filters import FilterBank
+from stagehil.measure.excitation import MultisineSpec
+from stagehil.stage.model import closed_loop_matrix
+from stagehil.stage.runner import FmuError, LoopBatch, RunStats, StageLoop, filter_state_space
+from stagehil.stage.trajectory import Plan, disturbance_period_s, hold_plan, synchronized_scan_plan
 
 log = logging.getLogger(__name__)
 COMMANDS = ("scan", "excite", "filter", "status")

@@ -18,7 +18,7 @@ Scan (journal Fig. 2; geometry from ``stage.toml [scan]``): from the current pos
 
 and a final ``idle`` hold of final_settle_s. Labels: the accelerate / constant / decelerate phases and the
 step *after* region ``i`` carry region ``i`` (the step to region 1 carries 0, as does the final hold);
-``phase`` indexes ``services.bus.PHASES``. Axes other than x and y are brought to 0 by the first step.
+``phase`` indexes ``stagehil.bus.PHASES``. Axes other than x and y are brought to 0 by the first step.
 
 Sampling: ``reference[k]`` is the position at ``t_k = k / rate_hz`` (relative to the plan start);
 ``acceleration[k]`` is the *mean* reference acceleration over ``[t_k, t_k+1)``, ``(v(t_k+1) - v(t_k)) /
@@ -33,9 +33,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from services.bus import PHASES
-from services.stage.model import N_AXES, StageParams
+from stagehil.bus import PHASES
+from stagehil.stage.model import N_AXES, StageParams
 
 PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
 _QUINTIC_PEAK_ACC = 10.0 / math.sqrt(3.0)  # max |s''| of 10 t^3 - 15 t^4 + 6 t^5 on [0, 1]
@@ -49,7 +48,7 @@ class Plan:
     ``reference`` (n, 6) position (m, rad) in axis order; ``acceleration`` (n, 6) mean reference
     acceleration over each sample interval (for the mass feedforward); ``excitation`` (n, 6) added at the
     input of G (error units); ``region`` (n,) int, 0 = none, 1..8; ``phase`` (n,) int into
-    ``services.bus.PHASES``.
+    ``stagehil.bus.PHASES``.
     """
 
     name: str
