@@ -229,6 +229,31 @@ def _cmd_measure_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_api_serve(args: argparse.Namespace) -> int:
+    """``stagehil api serve``: the REST design service (uvicorn) until SIGINT/SIGTERM; 2 bad settings."""
+    from stagehil.api.settings import SettingsError, load_settings
+
+    cmd = "api serve"
+    overrides = {
+        "host": args.host,
+        "port": args.port,
+        "data_dir": args.data,
+        "connect": tuple(args.connect),
+        "workers": args.workers,
+    }
+    try:
+        settings = load_settings(overrides)
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+    except SettingsError as exc:
+        return _error(cmd, exc, 2)
+    except OSError as exc:
+        return _error(cmd, f"--data {args.data}: {exc.strerror or exc}", 2)
+    from stagehil.api.app import serve
+
+    serve(settings)
+    return 0
+
+
 def _add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
     parser.add_argument(
         "--mode",
@@ -330,6 +355,18 @@ def build_parser() -> argparse.ArgumentParser:
     m_serve.add_argument("--data", type=Path, required=True, help="data directory for the datasets")
     _add_zenoh_arguments(m_serve)
     m_serve.set_defaults(func=_cmd_measure_serve)
+
+    api = sub.add_parser("api", help="the REST design service")
+    api_sub = api.add_subparsers(dest="api_command", required=True)
+    a_serve = api_sub.add_parser("serve", help="serve the REST API (uvicorn) until SIGINT/SIGTERM")
+    a_serve.add_argument("--host", default=None, help="address to bind (default 127.0.0.1: loopback only)")
+    a_serve.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    a_serve.add_argument("--data", type=Path, default=None, help="data directory (catalog and datasets)")
+    a_serve.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint (repeatable)"
+    )
+    a_serve.add_argument("--workers", type=int, default=None, help="design worker processes (default 2)")
+    a_serve.set_defaults(func=_cmd_api_serve)
 
     fmu = sub.add_parser("fmu", help="the stage plant FMU")
     fmu_sub = fmu.add_subparsers(dest="fmu_command", required=True)

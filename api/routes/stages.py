@@ -1,0 +1,180 @@
+"""``/stages``: stages and measurement services on the Zenoh bus, measurements, filter deployment."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi import Path as PathParam
+from stagehil import bus
+from stagehil.api import stages as zstages
+from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
+from stagehil.api.routes.designs import certified_result
+from stagehil.api.schemas import (
+    DeploymentOut,
+    FilterIn,
+    MeasurementIn,
+    MeasurementJobOut,
+    MeasurementJobPage,
+    StageOut,
+)
+from stagehil.api.store import ID_PATTERNS, new_id
+
+router = APIRouter(
+    prefix="/stages", tags=["stages"], dependencies=[Depends(require_token)], responses=AUTH_RESPONSES
+)
+StageIdPath = Annotated[
+    str,
+    PathParam(
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+        description="stage id (as given to stagehil stage run --id): letters, digits, '_', '.', '-'",
+    ),
+]
+JobIdPath = Annotated[str, PathParam(pattern=ID_PATTERNS["measurement"], description="measurement job id")]
+FILTER_TIMEOUT_S = 30.0  # the stage checks the exact closed loop before installing
+
+
+def _stage_key(stage_id: str) -> None:
+    try:
+        bus.stage_key(stage_id)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+
+
+def _require_alive(svc: Service, stage_id: str) -> None:
+    _stage_key(stage_id)
+    if not zstages.is_alive(svc.session, stage_id, svc.settings.stage_query_timeout_s):
+        raise HTTPException(
+            404, f"stage {stage_id} is not alive on the bus (no token {bus.stage_key(stage_id)})"
+        )
+
+
+def public_measurement(job: dict) -> MeasurementJobOut:
+    request, result = job["request"], job["result"] or {}
+    return MeasurementJobOut(
+        id=job["id"],
+        stage=job["stage"],
+        kind=request["kind"],
+        design=request["design"],
+        state=job["state"],
+        error=job["error"],
+        dataset=job["dataset"],
+        stage_s=result.get("stage_s"),
+        wall_s=result.get("wall_s"),
+        created=job["created"],
+        started=job["started"],
+        finished=job["finished"],
+    )
+
+
+@router.get("", response_model=list[StageOut], summary="Alive stages and measurement services, with status")
+def list_stages(svc: ServiceDep) -> list[StageOut]:
+    return [
+        StageOut.model_validate(s) for s in zstages.overview(svc.session, svc.settings.stage_query_timeout_s)
+    ]
+
+
+@router.post(
+    "/{stage_id}/measurements",
+    status_code=202,
+    response_model=MeasurementJobOut,
+    summary="Measure an FRD or error spectra on a stage (the dataset lands in the catalog)",
+    responses={
+        **error(404, "the stage is not alive"),
+        **error(409, "the design has no result, or its optimized filters are not certified stable"),
+        **error(422, "invalid request"),
+    },
+)
+def measure(stage_id: StageIdPath, body: MeasurementIn, svc: ServiceDep) -> MeasurementJobOut:
+    _stage_key(stage_id)
+    design = None
+    if body.design is not None:
+        design = certified_result(svc, body.design, "optimized")  # the stage installs the optimized bank
+    _require_alive(svc, stage_id)
+    job_id = new_id("measurement")
+    request = {"kind": body.kind, "design": body.design}
+    svc.store.add_job(job_id, "measurement", request, stage=stage_id)
+    svc.measurements.submit(job_id, stage_id, body.kind, design)
+    job = svc.store.get_job(job_id, "measurement")
+    assert job is not None
+    return public_measurement(job)
+
+
+@router.get(
+    "/{stage_id}/measurements",
+    response_model=MeasurementJobPage,
+    summary="Measurement jobs of a stage (paged)",
+)
+def list_measurements(
+    svc: ServiceDep,
+    stage_id: StageIdPath,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+) -> MeasurementJobPage:
+    jobs, total = svc.store.list_jobs("measurement", stage_id, limit, offset)
+    return MeasurementJobPage(
+        items=[public_measurement(j) for j in jobs], total=total, limit=limit, offset=offset
+    )
+
+
+@router.get(
+    "/{stage_id}/measurements/{job_id}",
+    response_model=MeasurementJobOut,
+    summary="A measurement job",
+    responses=error(404, "no such measurement job on this stage"),
+)
+def get_measurement(stage_id: StageIdPath, job_id: JobIdPath, svc: ServiceDep) -> MeasurementJobOut:
+    job = svc.store.get_job(job_id, "measurement")
+    if job is None or job["stage"] != stage_id:
+        raise HTTPException(404, f"no measurement job {job_id} on stage {stage_id}")
+    return public_measurement(job)
+
+
+@router.post(
+    "/{stage_id}/filter",
+    response_model=DeploymentOut,
+    summary="Install a design's bank on the stage (cmd/filter), or clear it",
+    description=(
+        "Refused (409) unless the chosen bank's certificate is `stable`; a refusal by the stage itself "
+        "(an experiment running, its exact closed loop unstable, a failed FMU) is passed through verbatim "
+        "in `detail`. `which=initial` sends the design result with its initial bank and certificate in "
+        "the places of the optimized ones (the stage installs a result's optimized bank)."
+    ),
+    responses={
+        **error(404, "the stage is not alive"),
+        **error(409, "not certified stable, or refused by the stage (its message verbatim)"),
+        **error(503, "the stage did not answer"),
+    },
+)
+def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> DeploymentOut:
+    _stage_key(stage_id)
+    if body.clear:
+        payload: dict = {"clear": True}
+    else:
+        assert body.design is not None
+        result = certified_result(svc, body.design, body.which)
+        payload = result
+        if body.which == "initial":
+            payload = {
+                **result,
+                "filters": {**result["filters"], "optimized": result["filters"]["initial"]},
+                "stability": {**result["stability"], "optimized": result["stability"]["initial"]},
+            }
+    _require_alive(svc, stage_id)
+    try:
+        reply = zstages.send_filter(svc.session, stage_id, payload, FILTER_TIMEOUT_S)
+    except zstages.StageUnavailableError as exc:
+        raise HTTPException(503, str(exc)) from None
+    which = None if body.clear else body.which
+    dep = svc.store.add_deployment(stage_id, body.design, which, body.clear, bool(reply.get("ok")), reply)
+    if not reply.get("ok"):
+        raise HTTPException(409, str(reply.get("error")))
+    return DeploymentOut(
+        id=dep["id"],
+        stage=stage_id,
+        design=body.design,
+        which=which,
+        clear=body.clear,
+        filter=reply.get("filter"),
+        created=dep["created"],
+    )

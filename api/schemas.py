@@ -1,0 +1,270 @@
+"""Request (``...In``) and response (``...Out``) models of the HTTP API.
+
+Request models only check shapes and types; the meaning (a design configuration's bounds, a data
+file's contents) is validated by the library (``stagehil.design.config``, the FRD/spectra
+readers), whose messages are returned as they are.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from stagehil.api.store import ID_PATTERNS
+
+DatasetId = Annotated[str, StringConstraints(pattern=ID_PATTERNS["dataset"])]
+DesignId = Annotated[str, StringConstraints(pattern=ID_PATTERNS["design"])]
+JobState = Literal["queued", "running", "done", "failed", "cancelled"]
+Which = Literal["initial", "optimized"]
+
+
+class ErrorOut(BaseModel):
+    """Every error: ``detail`` says what is wrong and where (a list for request-shape errors)."""
+
+    detail: str | list[dict[str, Any]]
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok"]
+    version: str
+    workers: int = Field(description="design worker processes")
+    auth: bool = Field(description="whether a bearer token is required")
+
+
+# --- datasets --------------------------------------------------------------------------------
+
+
+class GridOut(BaseModel):
+    n_f: int
+    f_min_hz: float
+    f_max_hz: float
+
+
+class DatasetOut(BaseModel):
+    """A dataset in the catalog (an FRD or error spectra)."""
+
+    id: str
+    kind: Literal["frd", "spectra"]
+    filename: str = Field(description="the uploaded file's name, or <kind>-<job>.npz when measured")
+    stage: str | None
+    origin: dict[str, str] = Field(description='{"upload": filename} or {"measurement": job id}')
+    axes: list[str]
+    grid: GridOut
+    regions: list[str] | None = Field(description="scan regions (spectra only)")
+    sidecar: dict[str, Any] | None = Field(description="how a measured dataset was measured")
+    size_bytes: int
+    sha256: str
+    created: float = Field(description="Unix time, s")
+
+
+class DatasetPage(BaseModel):
+    items: list[DatasetOut]
+    total: int
+    limit: int
+    offset: int
+
+
+# --- design jobs -----------------------------------------------------------------------------
+
+_Strict = ConfigDict(extra="forbid", strict=True)
+
+
+class DesignSectionIn(BaseModel):
+    """The ``[design]`` table of ``design.toml`` (every key optional; defaults as there)."""
+
+    model_config = _Strict
+    objective: Literal["frobenius", "row-l1"] | None = None
+    band_hz: list[float] | None = Field(None, description="[low, high] in Hz")
+    tolerance: float | None = None
+    max_iterations: int | None = None
+    zeta: float | None = None
+    K: float | None = None
+    v_s: float | None = None
+    v_u: float | None = None
+    scaling: Literal["rms", "mean"] | None = None
+
+
+class AxisSectionIn(BaseModel):
+    """An ``[axes.<name>]`` table of ``design.toml``."""
+
+    model_config = _Strict
+    resonances_hz: list[float] | Literal["auto"]
+    n_resonances: int | None = None
+    min_separation_hz: float | None = None
+    zeta: float | None = None
+
+
+class DesignConfigIn(BaseModel):
+    """The fields of ``design.toml`` as JSON: ``{"design": {...}, "axes": {"x": {...}}}``."""
+
+    model_config = _Strict
+    design: DesignSectionIn = Field(default_factory=DesignSectionIn)
+    axes: dict[str, AxisSectionIn]
+
+    def as_toml_tables(self) -> dict:
+        """The dict ``stagehil.design.config.config_from_dict`` reads (unset keys left out)."""
+        return {
+            "design": self.design.model_dump(exclude_unset=True),
+            "axes": {name: ax.model_dump(exclude_unset=True) for name, ax in self.axes.items()},
+        }
+
+
+class DesignIn(BaseModel):
+    """A design job: FRD datasets (several = robust design, the first nominal), spectra, config."""
+
+    model_config = ConfigDict(extra="forbid")
+    frd: list[DatasetId] = Field(min_length=1, max_length=16)
+    spectra: DatasetId
+    config: DesignConfigIn
+
+
+class ProgressOut(BaseModel):
+    """The latest accepted CCP iterate."""
+
+    iteration: int
+    gamma: float | None
+    step_s: float = Field(description="wall time of the step, s")
+    rows: int = Field(description="working-set rows carried into the next step")
+    note: str
+
+
+class ResonanceOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    f_hz: float
+    zeta: float
+    rho1: float
+    rho2: float
+
+
+class FilterBankOut(BaseModel):
+    """``stagehil.filterbank/1``: per axis, its resonant sections."""
+
+    model_config = ConfigDict(extra="allow")
+    format: Literal["stagehil.filterbank/1"]
+    axes: dict[str, list[ResonanceOut]]
+
+
+class DesignResultOut(BaseModel):
+    """``stagehil.design/1`` (the ``result.json`` of ``stagehil design``, see the README)."""
+
+    model_config = ConfigDict(extra="allow")
+    format: Literal["stagehil.design/1"]
+    status: Literal["converged", "max_iterations", "failed"]
+    message: str
+    axes: list[str]
+    objective: str
+    filters: dict[str, FilterBankOut]
+    metrics: dict[str, dict[str, Any]]
+    iterations: list[dict[str, Any]]
+    stability: dict[str, dict[str, Any]]
+    elapsed_s: float
+
+
+class DesignJobOut(BaseModel):
+    id: str
+    state: JobState
+    frd: list[str]
+    spectra: str
+    config: dict[str, Any]
+    progress: ProgressOut | None = Field(description="the latest iterate (None before the first)")
+    iterations: int = Field(description="iterates recorded so far")
+    error: str | None = Field(description="why the job failed or was cancelled")
+    cancel_requested: bool
+    engine_s: float | None = Field(description="the engine's own elapsed time, s (when finished)")
+    created: float
+    started: float | None
+    finished: float | None
+    result: DesignResultOut | None = Field(description="stagehil.design/1, when finished with a result")
+
+
+class DesignJobPage(BaseModel):
+    items: list[DesignJobOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class DiscreteFilterBankOut(BaseModel):
+    """``stagehil.discrete_filterbank/1``: per axis, SOS rows ``[b0, b1, b2, 1, a1, a2]``."""
+
+    model_config = ConfigDict(extra="allow")
+    format: Literal["stagehil.discrete_filterbank/1"]
+    sample_rate_hz: float
+    form: str
+    axes: dict[str, list[list[float]]]
+
+
+# --- stages ----------------------------------------------------------------------------------
+
+
+class ServiceOut(BaseModel):
+    alive: bool
+    status: dict[str, Any] | None = Field(description="its cmd/status reply (None: no answer)")
+
+
+class StageOut(BaseModel):
+    id: str
+    stage: ServiceOut
+    measurement: ServiceOut = Field(description="the measurement service of this stage id")
+
+
+class MeasurementIn(BaseModel):
+    """A measurement: ``frd`` (six multisine experiments, no filter) or ``spectra`` (an 8-region
+    scan with ``design``'s optimized filters installed first, or with none)."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["frd", "spectra"]
+    design: DesignId | None = None
+
+    @model_validator(mode="after")
+    def _frd_without_design(self) -> MeasurementIn:
+        if self.kind == "frd" and self.design is not None:
+            raise ValueError("the FRD is measured without filters (G excludes F): no design")
+        return self
+
+
+class MeasurementJobOut(BaseModel):
+    id: str
+    stage: str
+    kind: Literal["frd", "spectra"]
+    design: str | None
+    state: JobState
+    error: str | None
+    dataset: str | None = Field(description="the measured dataset (when done)")
+    stage_s: float | None = Field(description="stage time spent, s")
+    wall_s: float | None
+    created: float
+    started: float | None
+    finished: float | None
+
+
+class MeasurementJobPage(BaseModel):
+    items: list[MeasurementJobOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class FilterIn(BaseModel):
+    """Install a design's bank on the stage (``{"design", "which"}``) or remove it (``{"clear": true}``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    design: DesignId | None = None
+    which: Which = "optimized"
+    clear: bool = False
+
+    @model_validator(mode="after")
+    def _one_of(self) -> FilterIn:
+        if self.clear == (self.design is not None):
+            raise ValueError('give either {"design": id, "which": ...} or {"clear": true}')
+        return self
+
+
+class DeploymentOut(BaseModel):
+    id: str
+    stage: str
+    design: str | None
+    which: Which | None
+    clear: bool
+    filter: dict[str, Any] | None = Field(description="the bank the stage reports installed")
+    created: float

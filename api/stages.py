@@ -1,0 +1,76 @@
+"""The Zenoh side of ``/stages``: who is alive (liveliness tokens), their status (the existing
+``cmd/status`` queryables) and the stage's ``cmd/filter``, its reply passed on as it is."""
+
+from __future__ import annotations
+
+from stagehil import bus
+
+STAGE_TOKENS = "stagehil/stage/*"
+MEASURE_TOKENS = "stagehil/measure/*"
+
+
+class StageUnavailableError(RuntimeError):
+    """No reply from the stage (not alive, or not reachable from this server's session)."""
+
+
+def alive(session, pattern: str, timeout_s: float) -> list[str]:
+    """The ids of the liveliness tokens matching ``pattern`` (``stagehil/<role>/*``), sorted."""
+    ids = set()
+    for reply in session.liveliness().get(pattern, timeout=timeout_s):
+        if reply.ok is not None:
+            parts = str(reply.ok.key_expr).split("/")
+            if len(parts) == 3:
+                ids.add(parts[2])
+    return sorted(ids)
+
+
+def is_alive(session, stage_id: str, timeout_s: float) -> bool:
+    replies = session.liveliness().get(bus.stage_key(stage_id), timeout=timeout_s)
+    return any(r.ok is not None for r in replies)
+
+
+def query_all(session, keys: list[str], payload: dict, timeout_s: float) -> list[dict | None]:
+    """Send every query at once, then collect: one JSON reply per key (None: no reply)."""
+    handlers = [session.get(key, payload=bus.encode_json(payload), timeout=timeout_s) for key in keys]
+    out: list[dict | None] = []
+    for key, handler in zip(keys, handlers, strict=True):
+        answer = None
+        for reply in handler:
+            if reply.ok is not None and answer is None:
+                try:
+                    answer = bus.decode_json(reply.ok.payload.to_bytes(), f"reply of {key}")
+                except ValueError as exc:
+                    answer = {"ok": False, "error": str(exc)}
+        out.append(answer)
+    return out
+
+
+def overview(session, timeout_s: float) -> list[dict]:
+    """Every alive stage and measurement service with its status: ``[{"id", "stage": {"alive",
+    "status"}, "measurement": {"alive", "status"}}]`` (status None when it did not answer)."""
+    stages = alive(session, STAGE_TOKENS, timeout_s)
+    measures = alive(session, MEASURE_TOKENS, timeout_s)
+    ids = sorted(set(stages) | set(measures))
+    keys = [bus.stage_cmd_key(i, "status") for i in stages] + [
+        bus.measure_key(i, "cmd/status") for i in measures
+    ]
+    replies = dict(zip(keys, query_all(session, keys, {}, timeout_s), strict=True))
+    return [
+        {
+            "id": i,
+            "stage": {"alive": i in stages, "status": replies.get(bus.stage_cmd_key(i, "status"))},
+            "measurement": {"alive": i in measures, "status": replies.get(bus.measure_key(i, "cmd/status"))},
+        }
+        for i in ids
+    ]
+
+
+def send_filter(session, stage_id: str, payload: dict, timeout_s: float) -> dict:
+    """Send ``cmd/filter`` and return the stage's reply (``{"ok": true, "filter"}`` or ``{"ok":
+    false, "error"}``) unchanged; StageUnavailableError if nobody answers."""
+    (answer,) = query_all(session, [bus.stage_cmd_key(stage_id, "filter")], payload, timeout_s)
+    if answer is None:
+        raise StageUnavailableError(
+            f"stage {stage_id} did not answer {bus.stage_cmd_key(stage_id, 'filter')} within {timeout_s} s"
+        )
+    return answer
