@@ -11,14 +11,18 @@ from __future__ import annotations
 
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, HTTPException
-from fastapi.responses import JSONResponse
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute
 from stagehil import bus
 from stagehil.api.deps import Service
 from stagehil.api.jobs import DesignJobs, MeasurementJobs
 from stagehil.api.routes import datasets, designs, health, stages
 from stagehil.api.settings import Settings
 from stagehil.api.store import Store
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 MULTIPART_OVERHEAD_BYTES = 64 * 1024  # allowed on top of the upload limit for the form's framing
 
@@ -60,6 +64,21 @@ class BodyLimit:
         return await self.app(scope, counted, send)
 
 
+async def method_not_allowed(request: Request, exc: StarletteHTTPException) -> Response:
+    """405 with ``Allow`` listing every method of the path (not only those of the first route)."""
+    if exc.status_code != 405:
+        return await http_exception_handler(request, exc)
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        if isinstance(route, APIRoute) and route.matches(request.scope)[0] != Match.NONE:
+            methods |= route.methods
+    return JSONResponse(
+        {"detail": f"method {request.method} not allowed on {request.url.path}"},
+        status_code=405,
+        headers={"Allow": ", ".join(sorted(methods))},
+    )
+
+
 def start_service(settings: Settings) -> Service:
     """Open the catalog, recover it, start the workers and the Zenoh session."""
     import zenoh
@@ -99,6 +118,7 @@ def create_app(settings: Settings) -> FastAPI:
         description=DESCRIPTION,
         lifespan=lifespan,
     )
+    app.add_exception_handler(StarletteHTTPException, method_not_allowed)
     app.add_middleware(BodyLimit, limit=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES)
     for module in (health, datasets, designs, stages):
         app.include_router(module.router)

@@ -52,6 +52,7 @@ def require_token(
 
 
 AUTH_RESPONSES: dict = {
+    400: {"model": ErrorOut, "description": "the request body cannot be parsed"},
     401: {"model": ErrorOut, "description": "missing bearer token"},
     403: {"model": ErrorOut, "description": "invalid bearer token"},
     422: {"model": ErrorOut, "description": "invalid request (the message names the field)"},

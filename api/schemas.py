@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 from stagehil.api.store import ID_PATTERNS
 
 DatasetId = Annotated[str, StringConstraints(pattern=ID_PATTERNS["dataset"])]
@@ -208,19 +208,23 @@ class StageOut(BaseModel):
     measurement: ServiceOut = Field(description="the measurement service of this stage id")
 
 
-class MeasurementIn(BaseModel):
-    """A measurement: ``frd`` (six multisine experiments, no filter) or ``spectra`` (an 8-region
-    scan with ``design``'s optimized filters installed first, or with none)."""
+class FrdMeasurementIn(BaseModel):
+    """Measure the FRD: six orthogonal multisine experiments, no filter (G excludes F)."""
 
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["frd", "spectra"]
+    kind: Literal["frd"]
+
+
+class SpectraMeasurementIn(BaseModel):
+    """Measure the error spectra of an 8-region scan, with ``design``'s optimized filters installed
+    first, or with none."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["spectra"]
     design: DesignId | None = None
 
-    @model_validator(mode="after")
-    def _frd_without_design(self) -> MeasurementIn:
-        if self.kind == "frd" and self.design is not None:
-            raise ValueError("the FRD is measured without filters (G excludes F): no design")
-        return self
+
+MeasurementIn = Annotated[FrdMeasurementIn | SpectraMeasurementIn, Field(discriminator="kind")]
 
 
 class MeasurementJobOut(BaseModel):
@@ -245,19 +249,22 @@ class MeasurementJobPage(BaseModel):
     offset: int
 
 
-class FilterIn(BaseModel):
-    """Install a design's bank on the stage (``{"design", "which"}``) or remove it (``{"clear": true}``)."""
+class DeployIn(BaseModel):
+    """Install a design's bank on the stage."""
 
     model_config = ConfigDict(extra="forbid")
-    design: DesignId | None = None
+    design: DesignId
     which: Which = "optimized"
-    clear: bool = False
 
-    @model_validator(mode="after")
-    def _one_of(self) -> FilterIn:
-        if self.clear == (self.design is not None):
-            raise ValueError('give either {"design": id, "which": ...} or {"clear": true}')
-        return self
+
+class ClearIn(BaseModel):
+    """Remove the stage's resonant filters."""
+
+    model_config = ConfigDict(extra="forbid")
+    clear: Literal[True]
+
+
+FilterIn = DeployIn | ClearIn
 
 
 class DeploymentOut(BaseModel):

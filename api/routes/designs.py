@@ -22,6 +22,15 @@ router = APIRouter(
 )
 DesignIdPath = Annotated[str, PathParam(pattern=ID_PATTERNS["design"], description="design job id")]
 EVENT_POLL_S = 0.1
+SSE_EVENT_SCHEMA = {  # one event (Open API 3.1: the schema of a text/event-stream describes each event)
+    "type": "object",
+    "properties": {
+        "event": {"type": "string", "enum": ["state", "progress", "done", "failed", "cancelled"]},
+        "data": {"type": "string", "description": "a JSON object"},
+        "id": {"type": "string", "description": "progress events: the iterate's sequence number"},
+    },
+    "required": ["event", "data"],
+}
 KEEPALIVE_S = 15.0
 
 
@@ -163,7 +172,7 @@ def _event(name: str, data: dict, event_id: int | None = None) -> str:
     ),
     responses={
         200: {
-            "content": {"text/event-stream": {"schema": {"type": "string"}}},
+            "content": {"text/event-stream": {"schema": SSE_EVENT_SCHEMA}},
             "description": "the event stream",
         },
         **error(404, "no such design job"),

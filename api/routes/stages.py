@@ -11,6 +11,7 @@ from stagehil.api import stages as zstages
 from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
 from stagehil.api.routes.designs import certified_result
 from stagehil.api.schemas import (
+    ClearIn,
     DeploymentOut,
     FilterIn,
     MeasurementIn,
@@ -87,12 +88,13 @@ def list_stages(svc: ServiceDep) -> list[StageOut]:
 )
 def measure(stage_id: StageIdPath, body: MeasurementIn, svc: ServiceDep) -> MeasurementJobOut:
     _stage_key(stage_id)
+    design_id = getattr(body, "design", None)
     design = None
-    if body.design is not None:
-        design = certified_result(svc, body.design, "optimized")  # the stage installs the optimized bank
+    if design_id is not None:
+        design = certified_result(svc, design_id, "optimized")  # the stage installs the optimized bank
     _require_alive(svc, stage_id)
     job_id = new_id("measurement")
-    request = {"kind": body.kind, "design": body.design}
+    request = {"kind": body.kind, "design": design_id}
     svc.store.add_job(job_id, "measurement", request, stage=stage_id)
     svc.measurements.submit(job_id, stage_id, body.kind, design)
     job = svc.store.get_job(job_id, "measurement")
@@ -148,10 +150,11 @@ def get_measurement(stage_id: StageIdPath, job_id: JobIdPath, svc: ServiceDep) -
 )
 def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> DeploymentOut:
     _stage_key(stage_id)
-    if body.clear:
+    clear, design_id = isinstance(body, ClearIn), getattr(body, "design", None)
+    which = getattr(body, "which", None)
+    if isinstance(body, ClearIn):
         payload: dict = {"clear": True}
     else:
-        assert body.design is not None
         result = certified_result(svc, body.design, body.which)
         payload = result
         if body.which == "initial":
@@ -165,16 +168,15 @@ def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> Deployment
         reply = zstages.send_filter(svc.session, stage_id, payload, FILTER_TIMEOUT_S)
     except zstages.StageUnavailableError as exc:
         raise HTTPException(503, str(exc)) from None
-    which = None if body.clear else body.which
-    dep = svc.store.add_deployment(stage_id, body.design, which, body.clear, bool(reply.get("ok")), reply)
+    dep = svc.store.add_deployment(stage_id, design_id, which, clear, bool(reply.get("ok")), reply)
     if not reply.get("ok"):
         raise HTTPException(409, str(reply.get("error")))
     return DeploymentOut(
         id=dep["id"],
         stage=stage_id,
-        design=body.design,
+        design=design_id,
         which=which,
-        clear=body.clear,
+        clear=clear,
         filter=reply.get("filter"),
         created=dep["created"],
     )
