@@ -37,6 +37,7 @@ ID_PATTERNS = {
     "measurement": r"^mj-[0-9a-f]{16}$",
     "deployment": r"^dp-[0-9a-f]{16}$",
 }
+STAGE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"  # the stage ids the service addresses
 _PREFIX = {"dataset": "ds", "design": "dj", "measurement": "mj", "deployment": "dp"}
 _FILE_NAME = re.compile(r"^ds-[0-9a-f]{16}\.(npz|mat|csv|json)$")
 ACTIVE = ("queued", "running")

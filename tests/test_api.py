@@ -181,7 +181,8 @@ def test_bad_uploads_are_refused_with_the_readers_message_and_not_listed(api, fi
     assert not list((data / "tmp").iterdir())  # nothing left behind
 
 
-def test_a_design_job_streams_to_done_and_equals_the_engine_run_in_process(files, done_design):
+def test_a_design_job_streams_to_done_and_equals_the_engine_run_in_process(api, files, done_design):
+    client, _ = api
     _, frd, spectra = files
     _, events, job = done_design
     assert job["state"] == "done" and job["error"] is None, job
@@ -196,6 +197,7 @@ def test_a_design_job_streams_to_done_and_equals_the_engine_run_in_process(files
         [p["gamma"] for p in progress], [it["gamma"] for it in result["iterations"][1:]]
     )
     assert job["iterations"] == len(progress) and job["progress"]["iteration"] == progress[-1]["iteration"]
+    assert job["id"] in {j["id"] for j in client.get("/designs", params={"limit": 500}).json()["items"]}
     # a second code path: the same engine called in this process on the same data
     local = design([frd], spectra, config_from_dict(EXAMPLE_TABLES)).to_json()
     for which in ("initial", "optimized"):

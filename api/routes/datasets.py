@@ -12,11 +12,10 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, File, Form, HTTPException, Query, UploadFile
 from fastapi import Path as PathParam
 from fastapi.responses import StreamingResponse
-from stagehil import bus
 from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
 from stagehil.api.ingest import metadata, read_dataset, sha256_of
 from stagehil.api.schemas import DatasetOut, DatasetPage
-from stagehil.api.store import ID_PATTERNS, new_id
+from stagehil.api.store import ID_PATTERNS, STAGE_ID_PATTERN, new_id
 from stagehil.datafile import FORMATS, DataError
 from stagehil.frd import FRD
 
@@ -73,7 +72,9 @@ def get_dataset(svc: Service, dataset_id: str) -> dict:
 def upload(
     svc: ServiceDep,
     file: Annotated[UploadFile, File(description="the FRD or spectra file; the kind is detected")],
-    stage: Annotated[str | None, Form(description="the stage it was measured on (for filtering)")] = None,
+    stage: Annotated[
+        str | None, Form(pattern=STAGE_ID_PATTERN, description="the stage it was measured on (for filtering)")
+    ] = None,
 ) -> DatasetOut:
     name = _safe_name(file.filename or "")
     suffix = Path(name).suffix.lower()
@@ -81,11 +82,6 @@ def upload(
         raise HTTPException(
             422, f"file {name!r}: unknown format {suffix or '(none)'!r}; use one of {FORMATS}"
         )
-    if stage is not None:
-        try:
-            bus.stage_key(stage)
-        except ValueError as exc:
-            raise HTTPException(422, f"stage: {exc}") from None
     limit = svc.settings.max_upload_bytes
     tmp = svc.store.tmp_dir / secrets.token_hex(8)
     tmp.mkdir()

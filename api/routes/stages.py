@@ -19,7 +19,7 @@ from stagehil.api.schemas import (
     MeasurementJobPage,
     StageOut,
 )
-from stagehil.api.store import ID_PATTERNS, new_id
+from stagehil.api.store import ID_PATTERNS, STAGE_ID_PATTERN, new_id
 
 router = APIRouter(
     prefix="/stages", tags=["stages"], dependencies=[Depends(require_token)], responses=AUTH_RESPONSES
@@ -27,7 +27,7 @@ router = APIRouter(
 StageIdPath = Annotated[
     str,
     PathParam(
-        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+        pattern=STAGE_ID_PATTERN,
         description="stage id (as given to stagehil stage run --id): letters, digits, '_', '.', '-'",
     ),
 ]
