@@ -30,7 +30,7 @@ from stagehil.api.ingest import metadata, read_dataset, sha256_of
 from stagehil.api.store import Store, new_id
 
 log = logging.getLogger(__name__)
-WORKER_NICENESS = 5
+WORKER_NICENESS = 10
 
 
 class JobCancelledError(Exception):
