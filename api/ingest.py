@@ -10,6 +10,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
+import os
+import stat
 import zipfile
 from pathlib import Path
 
@@ -52,8 +54,14 @@ def detect_kind(path: Path) -> str:
 
 
 def read_dataset(path: Path, kind: str | None = None, source: str | None = None) -> FRD | Spectra:
-    """Read and validate ``path`` as ``kind`` (detected if None); messages name ``source``
-    (default: the path) instead of the path."""
+    """Read and validate ``path`` (a regular file, not a link) as ``kind`` (detected if None);
+    messages name ``source`` (default: the path) instead of the path."""
+    where = source or str(path)
+    try:
+        if not stat.S_ISREG(os.lstat(path).st_mode):  # a planted symbolic link is not followed
+            raise DataError(f"{where}: not a regular file")
+    except OSError as exc:
+        raise DataError(f"{where}: {exc.strerror or exc}") from None
     kind = kind or detect_kind(path)
     try:
         obj = FRD.load(path) if kind == "frd" else Spectra.load(path)
