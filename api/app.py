@@ -1,8 +1,8 @@
 """The FastAPI application: ``create_app(settings)``, and ``serve(settings)`` (uvicorn).
 
 At start-up the catalog is recovered (jobs a killed server left queued or running are failed with
-``service restarted``), the design workers are started and one Zenoh session is opened (peer mode,
-``settings.connect`` endpoints, multicast scouting off). At shutdown running jobs are failed with
+``service restarted``), the design workers are started and one Zenoh session is opened
+(``settings.zenoh_mode``, its endpoints, multicast scouting off). At shutdown running jobs are failed with
 ``service stopped`` (workers stop at their next iterate) and the session is closed. No CORS
 headers are sent (cross-origin browser calls are refused by the browser).
 """
@@ -87,7 +87,7 @@ def start_service(settings: Settings) -> Service:
     store.recover()
     design_jobs = DesignJobs(store, settings.workers)
     design_jobs.warm_up()
-    session = zenoh.open(bus.zenoh_config("peer", (), settings.connect))
+    session = zenoh.open(bus.zenoh_config(settings.zenoh_mode, settings.listen, settings.connect))
     return Service(
         settings, store, design_jobs, MeasurementJobs(store, session, settings.measure_timeout_s), session
     )

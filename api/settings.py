@@ -4,6 +4,7 @@ Environment variables (the command line wins where both are given):
 
 - ``STAGEHIL_API_DATA``: data directory (the SQLite catalog and the dataset files);
 - ``STAGEHIL_API_CONNECT``: Zenoh endpoints to connect to, comma separated;
+- ``STAGEHIL_API_ZENOH_MODE``: ``peer`` (default) or ``client`` (behind a Zenoh router);
 - ``STAGEHIL_API_WORKERS``: design worker processes;
 - ``STAGEHIL_API_MAX_UPLOAD_BYTES``: upload size limit (default 64 MiB);
 - ``STAGEHIL_API_TOKEN``: if set, every route except ``/health`` and the OpenAPI docs needs
@@ -15,7 +16,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -35,6 +36,8 @@ class Settings(BaseModel):
     port: int = Field(8000, ge=0, le=65535)  # 0: any free port (tests read it from the log)
     data_dir: Path = Path("stagehil-api-data")
     connect: tuple[str, ...] = ()  # Zenoh endpoints, e.g. tcp/127.0.0.1:7447
+    listen: tuple[str, ...] = ()  # Zenoh endpoints to listen on (rarely needed)
+    zenoh_mode: Literal["peer", "client"] = "peer"  # behind a router: client
     workers: int = Field(2, ge=1, le=64)  # design worker processes
     max_upload_bytes: int = Field(DEFAULT_MAX_UPLOAD_BYTES, ge=1)
     token: str | None = None  # bearer token; None = no authentication
@@ -48,7 +51,7 @@ class Settings(BaseModel):
             return None  # STAGEHIL_API_TOKEN= (empty) means no token
         return value
 
-    @field_validator("connect")
+    @field_validator("connect", "listen")
     @classmethod
     def _endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
         for ep in value:
@@ -64,13 +67,14 @@ class Settings(BaseModel):
 _ENV = {
     "data_dir": "STAGEHIL_API_DATA",
     "connect": "STAGEHIL_API_CONNECT",
+    "zenoh_mode": "STAGEHIL_API_ZENOH_MODE",
     "workers": "STAGEHIL_API_WORKERS",
     "max_upload_bytes": "STAGEHIL_API_MAX_UPLOAD_BYTES",
     "token": "STAGEHIL_API_TOKEN",
 }
 
 
-_OPTION = {"data_dir": "--data"}
+_OPTION = {"data_dir": "--data", "zenoh_mode": "--mode"}
 
 
 def load_settings(
@@ -89,8 +93,8 @@ def load_settings(
             )
             origin[field] = var
     for field, value in (overrides or {}).items():
-        if value is not None and not (field == "connect" and not value):
-            values[field] = tuple(value) if field == "connect" else value
+        if value is not None and not (field in ("connect", "listen") and not value):
+            values[field] = tuple(value) if field in ("connect", "listen") else value
             origin[field] = _OPTION.get(field, f"--{field.replace('_', '-')}")
     try:
         return Settings(**values)

@@ -239,6 +239,8 @@ def _cmd_api_serve(args: argparse.Namespace) -> int:
         "port": args.port,
         "data_dir": args.data,
         "connect": tuple(args.connect),
+        "listen": tuple(args.listen),
+        "zenoh_mode": args.mode,
         "workers": args.workers,
     }
     try:
@@ -363,8 +365,19 @@ def build_parser() -> argparse.ArgumentParser:
     a_serve.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
     a_serve.add_argument("--data", type=Path, default=None, help="data directory (catalog and datasets)")
     a_serve.add_argument(
-        "--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint (repeatable)"
+        "--mode",
+        choices=("peer", "client"),
+        default=None,
+        help="zenoh session mode (default peer; behind a router: client)",
     )
+    for flag, what in (("--connect", "connect to"), ("--listen", "listen on")):
+        a_serve.add_argument(
+            flag,
+            action="append",
+            default=[],
+            metavar="ENDPOINT",
+            help=f"zenoh endpoint to {what} (repeatable)",
+        )
     a_serve.add_argument("--workers", type=int, default=None, help="design worker processes (default 2)")
     a_serve.set_defaults(func=_cmd_api_serve)
 
