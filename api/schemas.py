@@ -268,10 +268,21 @@ FilterIn = DeployIn | ClearIn
 
 
 class DeploymentOut(BaseModel):
+    """A filter request sent to a stage's ``cmd/filter`` and the stage's answer."""
+
     id: str
     stage: str
     design: str | None
     which: Which | None
     clear: bool
+    ok: bool = Field(description="whether the stage installed it")
     filter: dict[str, Any] | None = Field(description="the bank the stage reports installed")
+    error: str | None = Field(description="the stage's refusal, verbatim")
     created: float
+
+
+class DeploymentPage(BaseModel):
+    items: list[DeploymentOut]
+    total: int
+    limit: int
+    offset: int

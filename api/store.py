@@ -427,6 +427,20 @@ class Store:
                 (dep_id, stage, design, which, int(clear), int(ok), _dumps(reply), time.time()),
             )
         row = self._conn().execute("SELECT * FROM deployments WHERE id = ?", (dep_id,)).fetchone()
+        return self._deployment(row)
+
+    @staticmethod
+    def _deployment(row: sqlite3.Row) -> dict:
         out = dict(row)
         out["reply"], out["clear"], out["ok"] = _loads(out["reply"]), bool(out["clear"]), bool(out["ok"])
         return out
+
+    def list_deployments(self, stage: str, limit: int = 50, offset: int = 0) -> tuple[list[dict], int]:
+        """A page of the filter requests sent to ``stage`` (oldest first, refused ones too) and the total."""
+        conn = self._conn()
+        total = conn.execute("SELECT COUNT(*) FROM deployments WHERE stage = ?", (stage,)).fetchone()[0]
+        rows = conn.execute(
+            "SELECT * FROM deployments WHERE stage = ? ORDER BY created, id LIMIT ? OFFSET ?",
+            (stage, limit, offset),
+        ).fetchall()
+        return [self._deployment(r) for r in rows], int(total)

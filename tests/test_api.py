@@ -253,6 +253,22 @@ def test_bad_design_requests_name_the_field(api, datasets):
     assert r.status_code == 422 and isinstance(r.json()["detail"], list)  # shape errors list every field
 
 
+def test_several_frds_make_a_robust_design_as_in_process(api, files, datasets):
+    client, _ = api
+    _, frd, spectra = files
+    frds = [datasets["frd.npz"]["id"], datasets["frd.mat"]["id"]]
+    job = client.post(
+        "/designs", json={"frd": frds, "spectra": datasets["spectra.csv"]["id"], "config": EXAMPLE_TABLES}
+    ).json()
+    job = wait_state(client, f"/designs/{job['id']}", ("done", "failed"))
+    assert job["state"] == "done" and job["frd"] == frds, job
+    local = design([frd, frd], spectra, config_from_dict(EXAMPLE_TABLES)).to_json()
+    assert job["result"]["status"] == local["status"]
+    assert job["result"]["metrics"]["optimized"]["fro_integral"] == pytest.approx(
+        local["metrics"]["optimized"]["fro_integral"], rel=1e-6
+    )
+
+
 def test_an_uncertified_design_is_done_but_its_filters_are_refused_409(api, datasets):
     client, _ = api
     body = {

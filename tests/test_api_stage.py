@@ -91,13 +91,16 @@ def test_measure_design_deploy_and_scan_again_through_the_api(tmp_path):
         r = client.post(f"/stages/{STAGE}/measurements", json={"kind": "frd"})
         assert r.status_code == 202, r.text
         frd_url = f"/stages/{STAGE}/measurements/{r.json()['id']}"
-        deadline = time.monotonic() + 60
-        while _stage_entry(client)["stage"]["status"]["state"] != "running":
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        refused = client.post(f"/stages/{STAGE}/filter", json={"clear": True})
-        assert refused.status_code == 409
-        detail = refused.json()["detail"]
+        # (the six experiments are queued one after the other: a request between two of them is
+        # installed, clearing nothing; ask until one meets an experiment)
+        refusals = []
+        while not refusals and client.get(frd_url).json()["state"] in ("queued", "running"):
+            r = client.post(f"/stages/{STAGE}/filter", json={"clear": True})
+            assert r.status_code in (200, 409), r.text
+            if r.status_code == 409:
+                refusals.append(r.json()["detail"])
+        assert refusals, "no filter request met a running experiment"
+        detail = refusals[0]
         assert detail.startswith("filter refused: experiment ") and detail.endswith(
             "; install filters between experiments"
         ), detail
@@ -169,6 +172,17 @@ def test_measure_design_deploy_and_scan_again_through_the_api(tmp_path):
 
         cleared = client.post(f"/stages/{STAGE}/filter", json={"clear": True})
         assert cleared.status_code == 200 and cleared.json()["filter"] is None
+        url = f"/stages/{STAGE}/deployments"  # what reached the stage, oldest first
+        total = client.get(url).json()["total"]
+        history = client.get(url, params={"offset": max(0, total - 3)}).json()["items"]
+        assert [(d["ok"], d["clear"], d["design"]) for d in history[-2:]] == [
+            (True, False, job["id"]),
+            (True, True, None),
+        ]
+        assert (
+            history[-3]["ok"] is False and history[-3]["error"] == detail
+        )  # the refusal, as the stage said it
+        assert FilterBank.from_json(history[-2]["filter"]) == bank
         client.close()
     finally:
         if procs[2:]:

@@ -13,6 +13,7 @@ from stagehil.api.routes.designs import certified_result
 from stagehil.api.schemas import (
     ClearIn,
     DeploymentOut,
+    DeploymentPage,
     FilterIn,
     MeasurementIn,
     MeasurementJobOut,
@@ -171,12 +172,36 @@ def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> Deployment
     dep = svc.store.add_deployment(stage_id, design_id, which, clear, bool(reply.get("ok")), reply)
     if not reply.get("ok"):
         raise HTTPException(409, str(reply.get("error")))
+    return public_deployment(dep)
+
+
+def public_deployment(dep: dict) -> DeploymentOut:
+    reply = dep["reply"]
     return DeploymentOut(
         id=dep["id"],
-        stage=stage_id,
-        design=design_id,
-        which=which,
-        clear=clear,
-        filter=reply.get("filter"),
+        stage=dep["stage"],
+        design=dep["design"],
+        which=dep["which"],
+        clear=dep["clear"],
+        ok=dep["ok"],
+        filter=reply.get("filter") if dep["ok"] else None,
+        error=None if dep["ok"] else str(reply.get("error")),
         created=dep["created"],
+    )
+
+
+@router.get(
+    "/{stage_id}/deployments",
+    response_model=DeploymentPage,
+    summary="The filter requests sent to a stage through this service (paged, refused ones too)",
+)
+def list_deployments(
+    svc: ServiceDep,
+    stage_id: StageIdPath,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+) -> DeploymentPage:
+    items, total = svc.store.list_deployments(stage_id, limit, offset)
+    return DeploymentPage(
+        items=[public_deployment(d) for d in items], total=total, limit=limit, offset=offset
     )
