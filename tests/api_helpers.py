@@ -100,11 +100,13 @@ def wait_state(client: httpx.Client, url: str, states: Sequence[str], timeout: f
         time.sleep(0.05)
 
 
-def read_events(client: httpx.Client, url: str, timeout: float = 120.0) -> list[tuple[str, dict]]:
+def read_events(
+    client: httpx.Client, url: str, timeout: float = 120.0, headers: dict | None = None
+) -> list[tuple[str, dict]]:
     """Every server-sent event of ``url`` until the stream ends: ``[(event, data), ...]``."""
     events: list[tuple[str, dict]] = []
     name, data = None, []
-    with client.stream("GET", url, timeout=timeout) as response:
+    with client.stream("GET", url, timeout=timeout, headers=headers) as response:
         assert response.status_code == 200, response.read()
         assert response.headers["content-type"].startswith("text/event-stream")
         for line in response.iter_lines():

@@ -198,6 +198,8 @@ def test_a_design_job_streams_to_done_and_equals_the_engine_run_in_process(api, 
     )
     assert job["iterations"] == len(progress) and job["progress"]["iteration"] == progress[-1]["iteration"]
     assert job["id"] in {j["id"] for j in client.get("/designs", params={"limit": 500}).json()["items"]}
+    resumed = read_events(client, f"/designs/{job['id']}/events", headers={"Last-Event-ID": "2"})
+    assert [d["iteration"] for e, d in resumed if e == "progress"] == [p["iteration"] for p in progress[3:]]
     # a second code path: the same engine called in this process on the same data
     local = design([frd], spectra, config_from_dict(EXAMPLE_TABLES)).to_json()
     for which in ("initial", "optimized"):

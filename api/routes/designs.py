@@ -7,7 +7,7 @@ import json
 import time
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi import APIRouter, Depends, Header, HTTPException, Query
 from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse, StreamingResponse
@@ -168,7 +168,7 @@ def _event(name: str, data: dict, event_id: int | None = None) -> str:
         "Events: `state` (`{state}`, when it changes to queued or running), `progress` (one per CCP "
         "iterate: `{iteration, gamma, step_s, rows, note}`, id = its sequence number), and a last event "
         "named after the final state (`done`, `failed` or `cancelled`: `{state, error, engine_s}`), "
-        "after which the stream ends."
+        "after which the stream ends. A client reconnecting with `Last-Event-ID` gets the iterates after it."
     ),
     responses={
         200: {
@@ -178,12 +178,18 @@ def _event(name: str, data: dict, event_id: int | None = None) -> str:
         **error(404, "no such design job"),
     },
 )
-async def events(job_id: DesignIdPath, svc: ServiceDep) -> StreamingResponse:
+async def events(
+    job_id: DesignIdPath,
+    svc: ServiceDep,
+    last_event_id: Annotated[
+        int | None, Header(ge=-1, le=2**62, description="resume after this progress event (reconnection)")
+    ] = None,
+) -> StreamingResponse:
     store = svc.store
     await run_in_threadpool(load_job, svc, job_id, False)
 
     async def stream():
-        seen, state, quiet_since = -1, None, time.monotonic()
+        seen, state, quiet_since = -1 if last_event_id is None else last_event_id, None, time.monotonic()
         while True:
             job = await run_in_threadpool(store.get_job, job_id, "design", False)
             rows = await run_in_threadpool(store.progress, job_id, seen)  # after the state: complete if final
