@@ -44,6 +44,7 @@ ACTIVE = ("queued", "running")
 FINAL = ("done", "failed", "cancelled")
 RESTARTED = "service restarted"
 _PROGRESS_COLS = "seq, k, gamma, step_s, rows, note, t"
+_JOB_COLS_WITHOUT_RESULT = "id, kind, stage, request, state, error, NULL AS result, dataset, engine_s, cancel, created, started, finished"
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS datasets (
@@ -296,12 +297,7 @@ class Store:
         return out
 
     def get_job(self, job_id: str, kind: str | None = None, with_result: bool = True) -> dict | None:
-        cols = (
-            "*"
-            if with_result
-            else "id, kind, stage, request, state, error, NULL AS result, dataset, "
-            "engine_s, cancel, created, started, finished"
-        )
+        cols = "*" if with_result else _JOB_COLS_WITHOUT_RESULT
         row = self._conn().execute(f"SELECT {cols} FROM jobs WHERE id = ?", (job_id,)).fetchone()
         if row is None or (kind is not None and row["kind"] != kind):
             return None
@@ -317,8 +313,7 @@ class Store:
         conn = self._conn()
         total = conn.execute(f"SELECT COUNT(*) FROM jobs WHERE {where}", args).fetchone()[0]
         rows = conn.execute(
-            "SELECT id, kind, stage, request, state, error, NULL AS result, dataset, engine_s, cancel, "
-            f"created, started, finished FROM jobs WHERE {where} ORDER BY created, id LIMIT ? OFFSET ?",
+            f"SELECT {_JOB_COLS_WITHOUT_RESULT} FROM jobs WHERE {where} ORDER BY created, id LIMIT ? OFFSET ?",
             [*args, limit, offset],
         ).fetchall()
         return [self._job(r) for r in rows], int(total)

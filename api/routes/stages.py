@@ -82,7 +82,7 @@ def list_stages(svc: ServiceDep) -> list[StageOut]:
     response_model=MeasurementJobOut,
     summary="Measure an FRD or error spectra on a stage (the dataset lands in the catalog)",
     responses={
-        **error(404, "the stage is not alive"),
+        **error(404, "the stage is not alive, or no such design job"),
         **error(409, "the design has no result, or its optimized filters are not certified stable"),
         **error(422, "invalid request"),
     },
@@ -144,7 +144,7 @@ def get_measurement(stage_id: StageIdPath, job_id: JobIdPath, svc: ServiceDep) -
         "the places of the optimized ones (the stage installs a result's optimized bank)."
     ),
     responses={
-        **error(404, "the stage is not alive"),
+        **error(404, "the stage is not alive, or no such design job"),
         **error(409, "not certified stable, or refused by the stage (its message verbatim)"),
         **error(503, "the stage did not answer"),
     },
