@@ -313,7 +313,8 @@ class Store:
         conn = self._conn()
         total = conn.execute(f"SELECT COUNT(*) FROM jobs WHERE {where}", args).fetchone()[0]
         rows = conn.execute(
-            f"SELECT {_JOB_COLS_WITHOUT_RESULT} FROM jobs WHERE {where} ORDER BY created, id LIMIT ? OFFSET ?",
+            f"SELECT {_JOB_COLS_WITHOUT_RESULT} FROM jobs WHERE {where} "
+            "ORDER BY created, id LIMIT ? OFFSET ?",
             [*args, limit, offset],
         ).fetchall()
         return [self._job(r) for r in rows], int(total)
