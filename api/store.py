@@ -44,7 +44,12 @@ ACTIVE = ("queued", "running")
 FINAL = ("done", "failed", "cancelled")
 RESTARTED = "service restarted"
 _PROGRESS_COLS = "seq, k, gamma, step_s, rows, note, t"
-_JOB_COLS_WITHOUT_RESULT = "id, kind, stage, request, state, error, NULL AS result, dataset, engine_s, cancel, created, started, finished"
+_JOB_COLS_WITHOUT_RESULT = ", ".join(
+    [
+        *("id", "kind", "stage", "request", "state", "error", "NULL AS result", "dataset"),
+        *("engine_s", "cancel", "created", "started", "finished"),
+    ]
+)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS datasets (
