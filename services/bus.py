@@ -41,11 +41,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from stagehil import formats
 from stagehil.axes import AXES
 from stagehil.datafile import json_safe
 
-SIGNALS_FORMAT = "stagehil.signals/1"
-EXPERIMENT_FORMAT = "stagehil.experiment/1"
+SIGNALS_FORMAT = formats.SIGNALS
+EXPERIMENT_FORMAT = formats.EXPERIMENT
 EXPERIMENT_STATES = ("done", "stopped", "failed")
 PHASES = ("idle", "accelerate", "constant", "decelerate", "step", "excite")
 SIGNAL_GROUPS = ("reference", "error", "plant_input", "excitation")

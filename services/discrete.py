@@ -32,9 +32,10 @@ from typing import Any
 
 import numpy as np
 import scipy.signal
+from stagehil import formats
 from stagehil.filters import FilterBank, FrozenMap, _as_freq, _check_axes_seq, _check_axis_name
 
-FORMAT = "stagehil.discrete_filterbank/1"
+FORMAT = formats.DISCRETE_FILTERBANK
 _C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 

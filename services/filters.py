@@ -30,9 +30,10 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import numpy as np
+from stagehil import formats
 from stagehil.axes import AXES
 
-FORMAT = "stagehil.filterbank/1"
+FORMAT = formats.FILTERBANK
 _V = TypeVar("_V")
 _RES_KEYS = ("f_hz", "zeta", "rho1", "rho2")
 

@@ -8,11 +8,9 @@ import math
 import numpy as np
 import pytest
 from stagehil.axes import AXES
+from stagehil.formats import MULTISINE as MULTISINE_FORMAT
 from stagehil.measure.excitation import (
-    MULTISINE_FORMAT,
-    MultisineSpec,
     amplitude_profile,
-    crest_factor,
     default_frd_experiments,
     line_grid,
     low_crest_phases,
@@ -23,14 +21,12 @@ from stagehil.measure.excitation import (
     schroeder_multisine,
     schroeder_phases,
 )
+from stagehil.multisine import MultisineSpec, Timing, crest_factor
 
 
 def _spec(**kw) -> MultisineSpec:
     args = dict(
-        rate_hz=1000.0,
-        period_samples=200,
-        periods=3,
-        transient_periods=1,
+        timing=Timing(1000.0, 200, 3, 1),
         lines=np.array([1, 3, 10, 57]),
         amplitudes=np.array([[1.0, 0.5, 0.25, 2.0], [0.0, 1.0, 1.0, 1.0]]),
         phases=np.array([[0.1, 1.0, 2.0, 3.0], [0.0, -1.0, 4.0, 6.0]]),
@@ -174,8 +170,8 @@ def test_schroeder_phases_classical_formula_and_low_crest():
     expected = np.mod(-np.pi * ell * (ell - 1) / n_l, 2 * np.pi)
     d = np.angle(np.exp(1j * (ph - expected)))
     assert np.max(np.abs(d)) < 1e-9
-    sch = schroeder_multisine(1000.0, 1000, lines, 1.0, ["x"])
-    rnd = random_phase_multisine(1000.0, 1000, lines, 1.0, ["x"], seed=3)
+    sch = schroeder_multisine(Timing(1000.0, 1000), lines, 1.0, ["x"])
+    rnd = random_phase_multisine(Timing(1000.0, 1000), lines, 1.0, ["x"], seed=3)
     assert sch.crest_factor()[0] < 1.9 < rnd.crest_factor()[0]
 
 
@@ -195,7 +191,7 @@ def test_low_crest_phases_bound_every_rotation():
     env = envelope_crest(ph)
     assert env < 0.8 * envelope_crest(schroeder_phases(k, a))
     for theta in np.arange(6) * np.pi / 3:
-        s = MultisineSpec(5000.0, n, 1, 0, k, a[None], np.mod(ph + theta, 2 * np.pi)[None], ("x",))
+        s = MultisineSpec(Timing(5000.0, n), k, a[None], np.mod(ph + theta, 2 * np.pi)[None], ("x",))
         assert s.crest_factor()[0] <= math.sqrt(2) * env + 1e-9
         assert s.crest_factor()[0] < 3.2
 
@@ -206,7 +202,7 @@ def test_orthogonal_experiments_excite_every_input_in_every_experiment(method):
     lines = np.array([2, 5, 9, 20])
     amp = np.array([1.0, 2.0, 3.0, 4.0])
     specs = orthogonal_experiments(
-        lines, amp, inputs, 1000.0, 100, 2, 1, method=method, phase_method="random"
+        lines, amp, inputs, Timing(1000.0, 100, 2, 1), method=method, phase_method="random"
     )
     assert len(specs) == 4 and all(s.inputs == inputs for s in specs)
     T = orthogonal_matrix(4, method)
@@ -223,9 +219,9 @@ def test_orthogonal_matrix_errors():
     with pytest.raises(ValueError, match="unknown orthogonal method"):
         orthogonal_matrix(2, "walsh")
     with pytest.raises(ValueError, match="unknown phase_method"):
-        orthogonal_experiments(np.array([1, 2]), 1.0, ("x",), 100.0, 10, 1, 0, phase_method="zero")
+        orthogonal_experiments(np.array([1, 2]), 1.0, ("x",), Timing(100.0, 10), phase_method="zero")
     with pytest.raises(ValueError, match=r"\(n_u,\) = \(2,\) per input"):
-        orthogonal_experiments(np.array([1, 2]), [1.0, 2.0, 3.0], ("x", "y"), 100.0, 10, 1, 0)
+        orthogonal_experiments(np.array([1, 2]), [1.0, 2.0, 3.0], ("x", "y"), Timing(100.0, 10))
 
 
 def test_random_phases_reproducible():

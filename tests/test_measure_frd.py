@@ -15,13 +15,13 @@ import pytest
 import scipy.linalg
 import scipy.signal
 from stagehil.measure.excitation import (
-    MultisineSpec,
     amplitude_profile,
     line_grid,
     orthogonal_experiments,
     random_phases,
 )
 from stagehil.measure.frd import estimate_frd, period_spectra
+from stagehil.multisine import MultisineSpec, Timing
 
 FS = 1000.0
 N = 500  # f0 = 2 Hz
@@ -107,7 +107,7 @@ def _specs(transient_periods: int, method: str = "dft", axes=AX, periods: int = 
     lines = line_grid(FS, N, (2.0, 400.0), (2.0, 20.0), None, 40)
     amp = 1e-6 * amplitude_profile(lines * FS / N, 20.0, 150.0)
     amps = np.tile(amp, (len(axes), 1))
-    return orthogonal_experiments(lines, amps, axes, FS, N, periods, transient_periods, method=method)
+    return orthogonal_experiments(lines, amps, axes, Timing(FS, N, periods, transient_periods), method=method)
 
 
 def _disturbance(rng, T, batch, colored=2e-7, white=2e-9, sinus=1e-7):
@@ -166,10 +166,7 @@ def test_more_experiments_than_inputs_is_least_squares(loop):
     specs = _specs(8)
     s1 = specs[1]
     extra = MultisineSpec(
-        FS,
-        N,
-        s1.periods,
-        s1.transient_periods,
+        s1.timing,
         s1.lines,
         s1.amplitudes,
         random_phases(3, s1.n_lines, seed=5),

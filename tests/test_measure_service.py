@@ -254,7 +254,7 @@ def test_bad_requests_are_refused_at_submit(rig, kind, payload, fragment):
     assert len(query(session, bus.measure_key(STAGE, "cmd/status"))["jobs"]) == jobs  # nothing queued
 
 
-def test_design_with_invalid_filters_fails_the_job_with_a_clear_error(rig):
+def test_design_with_invalid_filters_is_refused_at_submit_with_a_clear_error(rig):
     session, root, _ = rig
     bad = {
         "format": "stagehil.design/1",
@@ -262,10 +262,10 @@ def test_design_with_invalid_filters_fails_the_job_with_a_clear_error(rig):
         "filters": {"optimized": {"format": "nope"}},
     }
     reply = query(session, bus.measure_key(STAGE, "cmd/spectra"), {"name": "badfilter", "design": bad})
-    assert reply["ok"], reply
-    job = _wait_job(session, reply["job"], timeout=60)
-    assert job["state"] == "failed", job
-    assert "refused filter" in job["error"] and "stagehil.filterbank/1" in job["error"], job
+    assert not reply["ok"] and "'filters.optimized' is not a valid stagehil.filterbank/1" in reply["error"]
+    unstable = {**bad, "stability": {"optimized": {"verdict": "unstable", "reason": "winding 1"}}}
+    reply = query(session, bus.measure_key(STAGE, "cmd/spectra"), {"name": "badfilter", "design": unstable})
+    assert not reply["ok"] and "certificate is 'unstable'" in reply["error"] and "winding 1" in reply["error"]
     assert not (root / "data" / "badfilter.npz").exists()
     assert query(session, bus.measure_key(STAGE, "cmd/status"))["ok"]  # the service lives on
 

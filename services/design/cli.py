@@ -82,8 +82,8 @@ def run_export(
 
     ``sample_rate_hz`` in Hz; ``band_hz`` (Hz) where the discrete/continuous deviation is reported.
     Refuses (exit 2) a bank whose certificate is not ``stable`` or a band above Nyquist."""
+    from stagehil import formats
     from stagehil.discrete import discretize, max_relative_deviation
-    from stagehil.filters import FilterBank
 
     where = f"stagehil filters export: error: {design_path}"
     lo, hi = band_hz
@@ -100,15 +100,7 @@ def run_export(
             print(f"stagehil filters export: error: {problem}", file=sys.stderr)
             return 2
     try:
-        data = json.loads(Path(design_path).read_text())
-        verdict = data.get("stability", {}).get(which, {}).get("verdict")
-        if verdict != "stable":
-            print(
-                f"{where}: the {which} filters are certified {verdict!r}, not 'stable'; not exported",
-                file=sys.stderr,
-            )
-            return 2
-        bank = FilterBank.from_json(data["filters"][which])
+        bank = formats.read_design(json.loads(Path(design_path).read_text()), which)
         dbank = discretize(bank, sample_rate_hz)
     except OSError as exc:
         print(f"{where}: {exc.strerror}", file=sys.stderr)
@@ -116,7 +108,13 @@ def run_export(
     except json.JSONDecodeError as exc:
         print(f"{where}: not JSON ({exc})", file=sys.stderr)
         return 2
-    except (KeyError, TypeError, AttributeError, ValueError) as exc:
+    except formats.UncertifiedBankError as exc:
+        print(
+            f"{where}: the {which} filters are certified {exc.verdict!r}, not 'stable'; not exported",
+            file=sys.stderr,
+        )
+        return 2
+    except ValueError as exc:
         print(f"{where}: not a stagehil design result with filters.{which} ({exc})", file=sys.stderr)
         return 2
     for axis, dev in max_relative_deviation(bank, dbank, band_hz).items():

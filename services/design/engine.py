@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from stagehil import formats
 from stagehil.datafile import DataError
 from stagehil.design.ccp import (
     CCPResult,
@@ -33,7 +34,7 @@ from stagehil.filters import FilterBank, Resonance, resonant_basis
 from stagehil.frd import FRD, interpolate_response
 from stagehil.spectra import Spectra, pair
 
-RESULT_FORMAT = "stagehil.design/1"
+RESULT_FORMAT = formats.DESIGN
 
 
 @dataclass(frozen=True)

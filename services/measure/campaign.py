@@ -18,9 +18,9 @@ from stagehil.axes import AXES
 from stagehil.datafile import write_json_atomic
 from stagehil.frd import FRD
 from stagehil.measure.client import StageClient, StageError, experiment_name
-from stagehil.measure.excitation import MultisineSpec
 from stagehil.measure.frd import FRDEstimate, estimate_frd
 from stagehil.measure.spectra import scan_spectra
+from stagehil.multisine import MultisineSpec
 from stagehil.spectra import Spectra
 
 SCAN_DETREND = "linear"  # see stagehil.measure.spectra: the quasi-static trend is not the filters' job

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from stagehil.axes import AXES
 from stagehil.frd import FRD
-from stagehil.measure.excitation import MultisineSpec
+from stagehil.multisine import MultisineSpec
 
 # A per-line input matrix with a larger condition number is refused (the inputs are not
 # independently excited there: the estimate would amplify noise by this factor).

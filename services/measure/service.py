@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from stagehil import bus
+from stagehil import bus, formats
 from stagehil.datafile import json_safe
 from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
 from stagehil.measure.client import StageClient
@@ -38,7 +38,6 @@ from stagehil.measure.excitation import default_frd_experiments
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
-DESIGN_FORMAT = "stagehil.design/1"
 ACTIVE = ("queued", "running")
 
 
@@ -52,13 +51,11 @@ def check_name(name: object) -> str:
 
 
 def check_design(design: object) -> dict | None:
-    """The ``design`` of a request: absent (None) or a ``stagehil.design/1`` object."""
+    """The ``design`` of a request: absent (None) or a ``stagehil.design/1`` result whose optimized
+    filters are certified ``stable`` (ValueError otherwise: the stage would refuse it anyway)."""
     if design is None:
         return None
-    if not isinstance(design, dict):
-        raise ValueError(f"design must be a JSON object ({DESIGN_FORMAT}), got {type(design).__name__}")
-    if design.get("format") != DESIGN_FORMAT:
-        raise ValueError(f"design format is {design.get('format')!r}, expected {DESIGN_FORMAT!r}")
+    formats.read_design(design, "optimized")
     return design
 
 
@@ -152,9 +149,9 @@ class MeasureService:
         return handle
 
     def _submit(self, kind: str, request: dict) -> dict:
-        design = check_design(request.get("design"))
-        if kind == "frd" and design is not None:
+        if kind == "frd" and request.get("design") is not None:
             raise ValueError("the FRD is measured without filters (G excludes F): no design")
+        design = check_design(request.get("design"))
         n = next(self._counter)
         name = request.get("name")
         name = check_name(name if name is not None else f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{n}")

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from stagehil.axes import AXES
-from stagehil.stage.model import StageParams, default_params_path, load_stage_params, stage_fmu_dir
+from stagehil.stage.params import StageParams, default_params_path, load_stage_params, stage_fmu_dir
 
 MODEL_IDENTIFIER = "stage"
 CFLAGS = (
@@ -335,7 +335,7 @@ def fmi2_platform() -> str:
 def _source_files() -> list[Path]:
     d = stage_fmu_dir()
     files = sorted(d.glob("*.c")) + sorted(d.glob("*.h")) + sorted((d / "vendor" / "fmi2").glob("*.h"))
-    return [*files, Path(__file__).resolve(), Path(__file__).resolve().with_name("model.py")]
+    return [*files, Path(__file__).resolve(), Path(__file__).resolve().with_name("params.py")]
 
 
 def _compiler_id() -> str:

@@ -1,4 +1,4 @@
-"""Reference model of the simulated 6-DOF scan stage, read from ``stage_fmu/stage.toml``.
+"""Reference model of the simulated 6-DOF scan stage, from ``stage_fmu/stage.toml`` (``stage.params``).
 
 The same file feeds the FMU (``stagehil.stage.fmu_build``); this module is the independent Python
 truth the FMU and the measurement service are checked against.
@@ -18,314 +18,35 @@ State vector (n = 12 + 2 n_modes)::
 
 from __future__ import annotations
 
-import importlib.resources
 import math
-import tomllib
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 import scipy.linalg
-from stagehil.axes import AXES
+from stagehil.stage.params import (  # re-exported: the model's parameters and their reader
+    N_AXES,
+    StageParams,
+    default_params_path,
+    load_stage_params,
+    parse_stage_params,
+    stage_fmu_dir,
+)
 
-N_AXES = len(AXES)
+__all__ = [
+    "N_AXES",
+    "StageParams",
+    "closed_loop_matrix",
+    "default_params_path",
+    "load_stage_params",
+    "mass_matrix",
+    "parse_stage_params",
+    "sampled_open_loop",
+    "stage_fmu_dir",
+]
 
 # Permutation from axis order (x, y, theta_z, z, theta_x, theta_y) to the rigid-body order
 # (x, y, z, theta_x, theta_y, theta_z) in which the mass matrix is written.
 _AXIS_TO_BODY = (0, 1, 5, 2, 3, 4)
-
-
-def stage_fmu_dir() -> Path:
-    """Directory of the installed data package ``stagehil.stage_fmu``: ``stage.toml``, the C source
-    and the vendored FMI headers (found with :mod:`importlib.resources`, so it works from a wheel)."""
-    root = importlib.resources.files("stagehil.stage_fmu")
-    if not isinstance(root, Path):  # a zipped install: gcc needs real files
-        raise RuntimeError(f"stagehil.stage_fmu is not on the file system ({root!r}); install unzipped")
-    return root
-
-
-def default_params_path() -> Path:
-    """Path of the default parameter file ``stage_fmu/stage.toml``."""
-    return stage_fmu_dir() / "stage.toml"
-
-
-def _ro(a: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
-    arr = np.array(a, dtype=float)
-    if arr.shape != shape:
-        raise ValueError(f"stage parameter {name!r} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"stage parameter {name!r} must be finite, got {arr.tolist()}")
-    arr.setflags(write=False)
-    return arr
-
-
-def _num(v: Any, name: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ValueError(f"stage parameter {name!r} must be a number, got {v!r}")
-    x = float(v)
-    if not math.isfinite(x):
-        raise ValueError(f"stage parameter {name!r} must be finite, got {x}")
-    return x
-
-
-def _positive(v: Any, name: str) -> float:
-    x = _num(v, name)
-    if x <= 0.0:
-        raise ValueError(f"stage parameter {name!r} must be > 0, got {x}")
-    return x
-
-
-@dataclass(frozen=True, eq=False)
-class Mode:
-    """One flexible mode: frequency (Hz), relative damping, input/output participation (6,)."""
-
-    name: str
-    freq_hz: float
-    damping: float
-    input: np.ndarray
-    output: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
-class FloorVibration:
-    """Force-equivalent floor vibration: frequencies (n,) in Hz, amplitudes (n, 6) in N / N·m."""
-
-    freq_hz: np.ndarray
-    amplitude: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
-class Ripple:
-    """Linear-motor force ripple with spatial period ``period_m`` (m) along x; vectors (6,)."""
-
-    period_m: float
-    sin1: np.ndarray
-    cos1: np.ndarray
-    sin2: np.ndarray
-    cos2: np.ndarray
-    profile: np.ndarray  # (4,): 1 + p1 xi + p2 xi^2 + p3 eta + p4 xi eta
-
-
-@dataclass(frozen=True, eq=False)
-class CableSlab:
-    """Position-dependent cable-slab wrench; every coefficient is a (6,) vector in N / N·m."""
-
-    offset: np.ndarray
-    linear_x: np.ndarray
-    quadratic_x: np.ndarray
-    linear_y: np.ndarray
-    period_m: float
-    periodic: np.ndarray
-    periodic_x: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
-class Disturbances:
-    """The disturbance environment generated inside the FMU."""
-
-    scale: float
-    floor: FloorVibration
-    ripple: Ripple
-    cable: CableSlab
-
-
-@dataclass(frozen=True)
-class ScanRegion:
-    """One scan region: constant-velocity travel from ``x_start`` to ``x_end`` (m) at row ``y`` (m)."""
-
-    index: int
-    x_start: float
-    x_end: float
-    y: float
-
-
-@dataclass(frozen=True, eq=False)
-class ScanGeometry:
-    """Scan velocity (m/s), region length (m), row y positions (m), column x-centres (m)."""
-
-    velocity: float
-    region_length: float
-    rows_y: np.ndarray
-    columns_x: np.ndarray
-
-    def regions(self) -> tuple[ScanRegion, ...]:
-        """The scan regions, numbered from 1 row-major (rows outer, columns inner)."""
-        out = []
-        for yr in self.rows_y:
-            for xc in self.columns_x:
-                half = 0.5 * self.region_length
-                out.append(ScanRegion(len(out) + 1, float(xc - half), float(xc + half), float(yr)))
-        return tuple(out)
-
-
-@dataclass(frozen=True, eq=False)
-class StageParams:
-    """All physical parameters of the stage (see ``stage_fmu/stage.toml`` for meaning and units)."""
-
-    mass: float
-    inertia: np.ndarray  # (3,) Jxx, Jyy, Jzz about the CoG, kg·m²
-    cog_offset: np.ndarray  # (3,) CoG relative to the POC, body x, y, z, m
-    allocation: np.ndarray  # (6, 6) applied wrench per commanded wrench
-    sensor: np.ndarray  # (6, 6) measured pose per true pose
-    noise_std: np.ndarray  # (6,) m / rad
-    modes: tuple[Mode, ...]
-    stroke_x: np.ndarray  # (2,) m
-    stroke_y: np.ndarray  # (2,) m
-    scan: ScanGeometry
-    disturbance: Disturbances
-    source: Path | None = None
-
-    @property
-    def n_modes(self) -> int:
-        """Number of flexible modes."""
-        return len(self.modes)
-
-    @property
-    def n_states(self) -> int:
-        """Dimension of the continuous state (12 + 2 n_modes)."""
-        return 2 * N_AXES + 2 * len(self.modes)
-
-
-def _section(d: dict[str, Any], key: str) -> dict[str, Any]:
-    sec = d.get(key)
-    if not isinstance(sec, dict):
-        raise ValueError(f"stage parameter section [{key}] is missing")
-    return sec
-
-
-def _get(d: dict[str, Any], key: str, where: str) -> Any:
-    if key not in d:
-        raise ValueError(f"stage parameter {where}.{key} is missing")
-    return d[key]
-
-
-def parse_stage_params(data: dict[str, Any], source: Path | None = None) -> StageParams:
-    """Validate a parsed ``stage.toml`` mapping and return the parameters.
-
-    Raises ``ValueError`` naming the offending parameter (negative mass, zero damping, NaN, ...).
-    """
-    rigid = _section(data, "rigid")
-    mass = _positive(_get(rigid, "mass", "rigid"), "rigid.mass")
-    inertia = _ro(_get(rigid, "inertia", "rigid"), (3,), "rigid.inertia")
-    if np.any(inertia <= 0):
-        raise ValueError(f"stage parameter 'rigid.inertia' must be > 0, got {inertia.tolist()}")
-    cog = _ro(_get(rigid, "cog_offset", "rigid"), (3,), "rigid.cog_offset")
-
-    allocation = _ro(
-        _get(_section(data, "actuation"), "allocation", "actuation"), (6, 6), "actuation.allocation"
-    )
-    sensing = _section(data, "sensing")
-    sensor = _ro(_get(sensing, "sensor", "sensing"), (6, 6), "sensing.sensor")
-    noise_std = _ro(_get(sensing, "noise_std", "sensing"), (6,), "sensing.noise_std")
-    if np.any(noise_std < 0):
-        raise ValueError(f"stage parameter 'sensing.noise_std' must be >= 0, got {noise_std.tolist()}")
-
-    raw_modes = data.get("modes", [])
-    if not isinstance(raw_modes, list):
-        raise ValueError("stage parameter [[modes]] must be an array of tables")
-    modes = []
-    for k, m in enumerate(raw_modes, start=1):
-        where = f"modes[{k}]"
-        freq = _positive(_get(m, "freq_hz", where), f"{where}.freq_hz")
-        zeta = _num(_get(m, "damping", where), f"{where}.damping")
-        if not 0.0 < zeta < 1.0:
-            raise ValueError(f"stage parameter '{where}.damping' must be in (0, 1), got {zeta}")
-        modes.append(
-            Mode(
-                name=str(m.get("name", f"mode {k}")),
-                freq_hz=freq,
-                damping=zeta,
-                input=_ro(_get(m, "input", where), (6,), f"{where}.input"),
-                output=_ro(_get(m, "output", where), (6,), f"{where}.output"),
-            )
-        )
-
-    stroke = _section(data, "stroke")
-    stroke_x = _ro(_get(stroke, "x", "stroke"), (2,), "stroke.x")
-    stroke_y = _ro(_get(stroke, "y", "stroke"), (2,), "stroke.y")
-    for name, s in (("stroke.x", stroke_x), ("stroke.y", stroke_y)):
-        if not s[1] > s[0]:
-            raise ValueError(f"stage parameter {name!r} must be [min, max] with max > min, got {s.tolist()}")
-
-    scan_d = _section(data, "scan")
-    rows_y = np.array(_get(scan_d, "rows_y", "scan"), dtype=float)
-    cols_x = np.array(_get(scan_d, "columns_x", "scan"), dtype=float)
-    scan = ScanGeometry(
-        velocity=_positive(_get(scan_d, "velocity", "scan"), "scan.velocity"),
-        region_length=_positive(_get(scan_d, "region_length", "scan"), "scan.region_length"),
-        rows_y=_ro(rows_y, rows_y.shape, "scan.rows_y"),
-        columns_x=_ro(cols_x, cols_x.shape, "scan.columns_x"),
-    )
-
-    dist = _section(data, "disturbance")
-    floor_d = _section(dist, "floor")
-    ffreq = np.array(_get(floor_d, "freq_hz", "disturbance.floor"), dtype=float)
-    if ffreq.ndim != 1 or ffreq.size < 1:
-        raise ValueError("stage parameter 'disturbance.floor.freq_hz' must be a non-empty list")
-    ffreq = _ro(ffreq, ffreq.shape, "disturbance.floor.freq_hz")
-    if np.any(ffreq < 0):
-        raise ValueError(f"stage parameter 'disturbance.floor.freq_hz' must be >= 0, got {ffreq.tolist()}")
-    floor = FloorVibration(
-        freq_hz=ffreq,
-        amplitude=_ro(
-            _get(floor_d, "amplitude", "disturbance.floor"), (ffreq.size, 6), "disturbance.floor.amplitude"
-        ),
-    )
-    rip = _section(dist, "ripple")
-    w = "disturbance.ripple"
-    ripple = Ripple(
-        period_m=_positive(_get(rip, "period_m", w), f"{w}.period_m"),
-        sin1=_ro(_get(rip, "sin1", w), (6,), f"{w}.sin1"),
-        cos1=_ro(_get(rip, "cos1", w), (6,), f"{w}.cos1"),
-        sin2=_ro(_get(rip, "sin2", w), (6,), f"{w}.sin2"),
-        cos2=_ro(_get(rip, "cos2", w), (6,), f"{w}.cos2"),
-        profile=_ro(_get(rip, "profile", w), (4,), f"{w}.profile"),
-    )
-    cab = _section(dist, "cable")
-    w = "disturbance.cable"
-    cable = CableSlab(
-        offset=_ro(_get(cab, "offset", w), (6,), f"{w}.offset"),
-        linear_x=_ro(_get(cab, "linear_x", w), (6,), f"{w}.linear_x"),
-        quadratic_x=_ro(_get(cab, "quadratic_x", w), (6,), f"{w}.quadratic_x"),
-        linear_y=_ro(_get(cab, "linear_y", w), (6,), f"{w}.linear_y"),
-        period_m=_positive(_get(cab, "period_m", w), f"{w}.period_m"),
-        periodic=_ro(_get(cab, "periodic", w), (6,), f"{w}.periodic"),
-        periodic_x=_ro(_get(cab, "periodic_x", w), (6,), f"{w}.periodic_x"),
-    )
-    disturbance = Disturbances(
-        scale=_num(_get(dist, "scale", "disturbance"), "disturbance.scale"),
-        floor=floor,
-        ripple=ripple,
-        cable=cable,
-    )
-    params = StageParams(
-        mass=mass,
-        inertia=inertia,
-        cog_offset=cog,
-        allocation=allocation,
-        sensor=sensor,
-        noise_std=noise_std,
-        modes=tuple(modes),
-        stroke_x=stroke_x,
-        stroke_y=stroke_y,
-        scan=scan,
-        disturbance=disturbance,
-        source=source,
-    )
-    if np.any(np.linalg.eigvalsh(mass_matrix(params)) <= 0):
-        raise ValueError(
-            "stage parameters rigid.mass/inertia/cog_offset give a mass matrix that is not positive definite"
-        )
-    return params
-
-
-def load_stage_params(path: Path | None = None) -> StageParams:
-    """Read and validate ``stage.toml`` (default: the repository's ``stage_fmu/stage.toml``)."""
-    p = Path(path) if path is not None else default_params_path()
-    with p.open("rb") as f:
-        data = tomllib.load(f)
-    return parse_stage_params(data, source=p.resolve())
 
 
 def mass_matrix(params: StageParams) -> np.ndarray:

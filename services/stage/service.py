@@ -27,18 +27,17 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from stagehil import bus
+from stagehil import bus, formats
 from stagehil.axes import AXES
 from stagehil.discrete import discretize
 from stagehil.filters import FilterBank
-from stagehil.measure.excitation import MultisineSpec
+from stagehil.multisine import MultisineSpec
 from stagehil.stage.model import closed_loop_matrix
 from stagehil.stage.runner import FmuError, LoopBatch, RunStats, StageLoop, filter_state_space
 from stagehil.stage.trajectory import Plan, disturbance_period_s, hold_plan, synchronized_scan_plan
 
 log = logging.getLogger(__name__)
 COMMANDS = ("scan", "excite", "filter", "status")
-DESIGN_FORMAT = "stagehil.design/1"
 MAX_EXPERIMENT_S = 600.0  # default cap of one experiment's stage time (s)
 MAX_EXCITATION = 1e-2  # default cap of a multisine's peak per axis (m or rad, error units)
 MAX_NAME_LENGTH = 200
@@ -403,33 +402,16 @@ class StageService:
             raise ValueError(f"'clear' must be true or false, got {clear!r}")
         bank = None
         if not clear:
-            if request.get("format") != DESIGN_FORMAT:
+            if request.get("format") != formats.DESIGN:
                 return {
                     "ok": False,
-                    "error": f"filter refused: expected a design result (format {DESIGN_FORMAT}) "
+                    "error": f"filter refused: expected a design result (format {formats.DESIGN}) "
                     'or {"clear": true}',
                 }
-            stability = request.get("stability")
-            cert = stability.get("optimized") if isinstance(stability, dict) else None
-            if not isinstance(cert, dict) or not isinstance(cert.get("verdict"), str):
-                raise ValueError(
-                    "'stability' must be an object with 'optimized': {'verdict': ...} "
-                    "(the certificate of the design's optimized filters)"
-                )
-            filters = request.get("filters")
-            if not isinstance(filters, dict) or not isinstance(filters.get("optimized"), dict):
-                raise ValueError("'filters' must be an object with 'optimized': <a stagehil.filterbank/1>")
-            if cert["verdict"] != "stable":
-                reason = cert.get("reason") or "no reason given"
-                return {
-                    "ok": False,
-                    "error": f"filter refused: the design's certificate is {cert['verdict']!r}, not "
-                    f"'stable' ({reason})",
-                }
             try:
-                bank = FilterBank.from_json(filters["optimized"])
-            except (ValueError, KeyError, TypeError) as exc:
-                raise ValueError(f"'filters.optimized' is not a valid stagehil.filterbank/1: {exc}") from None
+                bank = formats.read_design(request, "optimized")
+            except formats.UncertifiedBankError as exc:
+                return {"ok": False, "error": f"filter refused: {exc}"}
             if (refusal := self._filter_refusal()) is not None:  # before the costly check
                 return refusal
             radius = closed_loop_radius(self.loop, bank)
