@@ -9,9 +9,15 @@ from pathlib import Path
 
 
 def _cmd_fmu_build(args: argparse.Namespace) -> int:
-    from stagehil.stage.fmu_build import build_fmu
+    from stagehil.stage.fmu_build import FmuBuildError, build_fmu
 
-    path = build_fmu(out=args.out, params=args.params)
+    try:
+        path = build_fmu(out=args.out, params=args.params)
+    except OSError as exc:  # a missing/unreadable --params or an unwritable --out or cache
+        return _error("fmu build", f"{exc.filename or ''}: {exc.strerror or exc}", 2)
+    except (ValueError, FmuBuildError) as exc:  # bad parameter (named), TOML syntax, no or failing gcc
+        where = f"{args.params}: " if args.params is not None and isinstance(exc, ValueError) else ""
+        return _error("fmu build", f"{where}{exc}", 2)
     print(path)
     return 0
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -405,8 +405,15 @@ def json_safe(obj: object) -> object:
 def unwritable_reason(path: Path) -> str | None:
     """None if ``path`` can be written, else why not (checked before a long computation)."""
     parent = Path(path).resolve().parent
+    if parent.exists() and not parent.is_dir():
+        return f"{path}: {parent} is not a directory"
     if not parent.is_dir():
         return f"{path}: the directory {parent} does not exist"
-    if not os.access(parent, os.W_OK):
-        return f"{path}: the directory {parent} is not writable"
+    # try it: os.access says yes to root everywhere, also where no file can be created (a read-only
+    # mount, sysfs, an NFS root squash)
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=".stagehil-probe-"):
+            pass
+    except OSError as exc:
+        return f"{path}: the directory {parent} is not writable ({exc.strerror})"
     return None

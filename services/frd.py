@@ -20,6 +20,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from stagehil.datafile import (
@@ -114,6 +115,32 @@ class FRD:
             self.freq_hz, self.response, np.asarray(freq_hz, dtype=float), self.source
         )
 
+    # --- python-control interop (optional: python-control is not a dependency) -------------
+
+    def to_control(self) -> Any:
+        """This FRD as python-control's ``FrequencyResponseData`` (response (n_y, n_u, n_f),
+        omega in rad/s, input and output names kept). Needs ``pip install control``."""
+        control = _python_control()
+        return control.FrequencyResponseData(
+            np.moveaxis(self.response, 0, -1),
+            2.0 * np.pi * self.freq_hz,
+            inputs=list(self.inputs),
+            outputs=list(self.outputs),
+        )
+
+    @classmethod
+    def from_control(cls, sys: Any) -> FRD:
+        """An FRD from python-control's ``FrequencyResponseData`` (omega in rad/s -> Hz; its
+        input/output names are the axis names and are validated like a file's)."""
+        resp = np.asarray(sys.frdata if hasattr(sys, "frdata") else sys.fresp)  # (n_y, n_u, n_f)
+        return cls(
+            np.asarray(sys.omega, dtype=float) / (2.0 * np.pi),
+            np.moveaxis(resp, -1, 0),
+            tuple(sys.output_labels),
+            tuple(sys.input_labels),
+            source="<python-control FrequencyResponseData>",
+        )
+
     # --- files -------------------------------------------------------------------------------
 
     def save(self, path: Path | str) -> None:
@@ -125,6 +152,14 @@ class FRD:
         """Read ``.npz``, ``.mat`` or ``.csv`` (by suffix) and validate; errors name the file and key."""
         freq, response, outputs, inputs, src = load_container(path, LAYOUT)
         return cls(freq, response, outputs, inputs, source=src)
+
+
+def _python_control() -> Any:
+    try:
+        import control
+    except ImportError as exc:
+        raise ImportError("FRD <-> python-control needs the 'control' package: pip install control") from exc
+    return control
 
 
 def interpolate_response(

@@ -147,6 +147,7 @@ def _settled(value, quiet: float = 0.3, timeout: float = 30.0):
     return last
 
 
+@pytest.mark.slow
 def test_paced_publisher_drops_and_counts_while_the_network_is_stuck():
     """block=False (paced stage): with the publisher thread stuck behind a subscriber that does not
     consume, submit still returns; what does not fit the queue is dropped and counted, and the
@@ -184,6 +185,7 @@ def test_paced_publisher_drops_and_counts_while_the_network_is_stuck():
     assert sub.batches[-1].dropped > 0
 
 
+@pytest.mark.slow
 def test_free_running_publisher_waits_and_loses_nothing():
     """block=True (free-running stage): submit waits while the subscriber is stuck (backpressure),
     nothing is dropped, and the end record arrives after every batch."""
@@ -223,6 +225,7 @@ def test_free_running_publisher_waits_and_loses_nothing():
     assert sub.order == ["batch"] * n + ["record"] and sub.records[0]["batches"] == n
 
 
+@pytest.mark.slow
 def test_closing_a_stuck_publisher_is_quiet_and_prompt(caplog):
     """close() with a full queue and the thread stuck in the network: it gives up after its
     timeout, counts what was not delivered, and logs no traceback."""
@@ -253,6 +256,7 @@ def test_closing_a_stuck_publisher_is_quiet_and_prompt(caplog):
     assert not [r for r in caplog.records if r.exc_info], [r.getMessage() for r in caplog.records]
 
 
+@pytest.mark.slow
 def test_incomplete_experiment_data_is_refused():
     data = np.zeros((10, len(bus.COLUMNS)))
     batches = [bus.SignalBatch("s", k, "e", data) for k in (4, 5, 7, 8)]
@@ -296,6 +300,7 @@ class _FakeStage:
             self.token.undeclare()
 
 
+@pytest.mark.slow
 def test_client_gives_up_when_the_stage_disappears_and_forgets_the_experiment():
     import zenoh
     from stagehil.measure.client import StageClient
@@ -316,6 +321,7 @@ def test_client_gives_up_when_the_stage_disappears_and_forgets_the_experiment():
             stage.close()
 
 
+@pytest.mark.slow
 def test_client_reports_a_stopped_experiment_and_ignores_others_batches():
     import zenoh
     from stagehil.measure.client import StageClient

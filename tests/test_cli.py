@@ -8,7 +8,9 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
+pytestmark = pytest.mark.slow  # every test runs the CLI as a subprocess
 
 def _run(*args: str, cwd) -> subprocess.CompletedProcess:
     return subprocess.run(

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from stagehil.cli import main
@@ -93,16 +94,27 @@ def test_unusable_output_is_refused_before_measuring(capsys, tmp_path, out, frag
     assert code == 2 and err.startswith("stagehil measure frd: error: ") and fragment in err, err
 
 
-def test_unwritable_output_directory_is_refused(capsys, tmp_path):
+def _unwritable_dir(tmp_path: Path) -> Path:
+    """A directory this process cannot create files in: a mode-0500 one for a normal user; for
+    root (whom modes do not stop) /sys, where sysfs refuses new files to everyone."""
     locked = tmp_path / "locked"
     locked.mkdir(mode=0o500)
+    return Path("/sys") if os.geteuid() == 0 else locked
+
+
+def test_unwritable_output_directory_is_refused(capsys, tmp_path):
+    target = _unwritable_dir(tmp_path)
     try:
-        if os.access(locked, os.W_OK):
-            pytest.skip("running as a user that can write anywhere")
-        code, err = _run(capsys, "measure", "frd", "--stage", "s1", "--out", str(locked / "frd.npz"))
+        code, err = _run(capsys, "measure", "frd", "--stage", "s1", "--out", str(target / "frd.npz"))
         assert code == 2 and "not writable" in err, err
     finally:
-        locked.chmod(0o700)
+        (tmp_path / "locked").chmod(0o700)
+
+
+def test_output_under_a_file_is_refused(capsys, tmp_path):
+    (tmp_path / "plain").write_text("a file, not a directory")
+    code, err = _run(capsys, "measure", "frd", "--stage", "s1", "--out", str(tmp_path / "plain" / "frd.npz"))
+    assert code == 2 and "is not a directory" in err, err
 
 
 @pytest.mark.parametrize(

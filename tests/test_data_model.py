@@ -448,3 +448,29 @@ def test_csv_with_byte_order_mark_loads(tmp_path):
     path.write_text("\ufeff" + _CSV_HEADER + "1,2,3\n2,3,4\n", encoding="utf-8")
     frd = FRD.load(path)
     np.testing.assert_array_equal(frd.response[:, 0, 0], [2 + 3j, 3 + 4j])
+
+
+def test_frd_to_and_from_python_control():
+    """Round trip through python-control's FrequencyResponseData: shape order (n_y, n_u, n_f) vs
+    (n_f, n_y, n_u), rad/s vs Hz, names kept; its own evaluation agrees with ours."""
+    control = pytest.importorskip("control")
+    freq = np.array([0.5, 2.0, 10.0, 80.0])
+    rng = np.random.default_rng(3)
+    resp = rng.standard_normal((4, 2, 2)) + 1j * rng.standard_normal((4, 2, 2))
+    frd = FRD(freq, resp, ("x", "theta_y"), ("x", "theta_y"))
+    sys = frd.to_control()
+    assert isinstance(sys, control.FrequencyResponseData)
+    assert sys.output_labels == ["x", "theta_y"] and sys.input_labels == ["x", "theta_y"]
+    np.testing.assert_allclose(sys.omega, 2 * np.pi * freq, rtol=1e-15)
+    np.testing.assert_array_equal(sys.frdata[0, 1, 2], resp[2, 0, 1])  # G_{x, theta_y} at 10 Hz
+    np.testing.assert_allclose(sys(2j * np.pi * 80.0), resp[3], rtol=1e-12)
+    back = FRD.from_control(sys)
+    assert back == frd
+    tf = control.tf([1.0], [1.0, 2.0, 0.0])  # an independent SISO system, named like our axes
+    siso = control.frd(tf, 2 * np.pi * freq)
+    siso = control.FrequencyResponseData(siso.frdata, siso.omega, inputs=["z"], outputs=["z"])
+    got = FRD.from_control(siso)
+    s = 2j * np.pi * freq
+    np.testing.assert_allclose(got.response[:, 0, 0], 1.0 / (s * s + 2.0 * s), rtol=1e-12)
+    with pytest.raises(DataError, match="'inputs'"):
+        FRD.from_control(control.FrequencyResponseData(siso.frdata, siso.omega, inputs=["a"], outputs=["z"]))

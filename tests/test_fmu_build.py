@@ -8,6 +8,7 @@ import subprocess
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fmpy import read_model_description
 from stagehil.cli import main as cli_main
@@ -120,3 +121,91 @@ def test_only_fmi2_functions_are_exported(stage_fmu, tmp_path):
     ).read_text()
     expected = set(re.findall(r"FMI2_Export\s+fmi2\w+TYPE\s+(fmi2\w+);", header))
     assert exported == expected
+
+
+def test_model_description_metadata_and_units(stage_fmu):
+    """Author, licence, generation time and a unit on every parameter that has a dimension."""
+    import xml.etree.ElementTree as ET
+
+    with zipfile.ZipFile(stage_fmu) as zf:
+        root = ET.fromstring(zf.read("modelDescription.xml"))
+        names = set(zf.namelist())
+    assert root.get("author") == "stagehil" and "BSD" in root.get("license")
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", root.get("generationDateAndTime"))
+    files = [f.get("name") for f in root.find("CoSimulation").find("SourceFiles")]
+    assert files == ["stage.c"] and "sources/stage.c" in names and "sources/fmi2Functions.h" in names
+    assert "documentation/licenses/fmi2-LICENSE.txt" in names
+    units = {sv.get("name"): sv[0].get("unit") for sv in root.find("ModelVariables")}
+    forces = ("N", "N", "N.m", "N", "N.m", "N.m")
+    for k in range(1, 5):  # the floor-vibration amplitudes: a force unit per column (axis)
+        assert [units[f"floor_amplitude[{k},{j}]"] for j in range(1, 7)] == list(forces)
+    assert units["allocation[3,1]"] == "m" and units["allocation[1,3]"] == "1/m"
+    assert units["allocation[1,1]"] is None  # N per N: dimensionless
+    assert units["sensor[1,3]"] == "m/rad" and units["sensor[3,1]"] == "rad/m"
+    declared = {u.get("name") for u in root.find("UnitDefinitions")}
+    assert {u for u in units.values() if u} <= declared
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="fmpy builds source FMUs with cmake")
+def test_fmpy_compiles_the_source_fmu_and_it_matches_the_binary(stage_fmu, tmp_path):
+    """The FMU is a valid source FMU: fmpy rebuilds its binary from sources/ alone, and the rebuilt
+    binary gives the same outputs as the shipped one (to rounding: other compiler flags)."""
+    from fmpy import extract, simulate_fmu
+    from fmpy.build import build_platform_binary
+
+    shipped = extract(str(stage_fmu), str(tmp_path / "shipped"))
+    rebuilt = extract(str(stage_fmu), str(tmp_path / "rebuilt"))
+    shutil.rmtree(Path(rebuilt) / "binaries")
+    (tmp_path / "build").mkdir()
+    build_platform_binary(rebuilt, build_dir=tmp_path / "build")
+    assert (Path(rebuilt) / "binaries" / fmi2_platform() / "stage.so").is_file()
+    runs = [
+        simulate_fmu(
+            d, stop_time=0.2, output_interval=1e-3, output=["y[3]", "d[4]"], start_values={"seed": 3}
+        )
+        for d in (shipped, rebuilt)
+    ]
+    for name in ("y[3]", "d[4]"):
+        a, b = runs[0][name], runs[1][name]
+        assert np.max(np.abs(a)) > 0
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9 * np.max(np.abs(a)))
+
+
+def _fmu_build_cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    import os
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-m", "stagehil.cli", "fmu", "build", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def test_fmu_build_bad_params_is_exit_2_naming_the_parameter(tmp_path):
+    bad = tmp_path / "stage.toml"
+    bad.write_text(default_params_path().read_text().replace("mass = 420.0", "mass = -1.0", 1))
+    res = _fmu_build_cli("--params", str(bad), env={"STAGEHIL_CACHE": str(tmp_path / "c")})
+    assert res.returncode == 2, res.stderr
+    assert "stagehil fmu build: error:" in res.stderr and "rigid.mass" in res.stderr
+    assert str(bad) in res.stderr
+    assert "Traceback" not in res.stderr
+    res = _fmu_build_cli("--params", str(tmp_path / "missing.toml"))
+    assert res.returncode == 2 and "missing.toml" in res.stderr and "Traceback" not in res.stderr
+    bad.write_text("[rigid\\nmass = 1")
+    res = _fmu_build_cli("--params", str(bad))
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+
+
+def test_fmu_build_without_gcc_is_exit_2(tmp_path):
+    """A PATH without gcc: the message says gcc is needed."""
+    import sys
+
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    (bindir / "python").symlink_to(sys.executable)
+    res = _fmu_build_cli(env={"PATH": str(bindir), "STAGEHIL_CACHE": str(tmp_path / "c")})
+    assert res.returncode == 2, res.stderr
+    assert "gcc is needed to build the stage FMU" in res.stderr and "Traceback" not in res.stderr

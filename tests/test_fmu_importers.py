@@ -13,6 +13,8 @@ except ImportError:  # tests/ is not a package: pytest puts tests/ itself on sys
 
 __all__ = ["stage_fmu"]  # the fixture
 
+pytestmark = pytest.mark.slow  # runs the FMU under a second importer (libcosim)
+
 STEP = 1e-4
 N_STEPS = 2000
 START = {"pos0[1]": -0.6, "pos0[2]": 0.2, "vel0[1]": 0.5, "dist_scale": 1.3}

@@ -105,6 +105,7 @@ def measured(rig):
     return frd, spectra
 
 
+@pytest.mark.slow
 def test_measured_frd_matches_the_exact_sampled_open_loop(measured):
     frd, _ = measured
     params = load_stage_params()
@@ -124,6 +125,7 @@ def test_measured_frd_matches_the_exact_sampled_open_loop(measured):
     assert np.median(rel_row) < 0.01 and np.percentile(rel_row, 95) < 0.05
 
 
+@pytest.mark.slow
 def test_two_identical_scans_agree_apart_from_noise(measured):
     _, (s1, s2) = measured
     assert s1.regions == tuple(f"r{k}" for k in range(1, 9))
@@ -134,6 +136,7 @@ def test_two_identical_scans_agree_apart_from_noise(measured):
     assert diff < 0.1, diff
 
 
+@pytest.mark.slow
 def test_design_on_measured_data_lowers_the_measured_frobenius_figure(rig, measured):
     session, _, _ = rig
     frd, (s1, _) = measured
@@ -153,6 +156,7 @@ def test_design_on_measured_data_lowers_the_measured_frobenius_figure(rig, measu
     assert ratio < 1.0
 
 
+@pytest.mark.slow
 def test_sidecars_say_how_it_was_measured(rig, measured):
     _, root, _ = rig
     frd_side = json.loads((root / "data" / "frd.json").read_text())
@@ -163,6 +167,7 @@ def test_sidecars_say_how_it_was_measured(rig, measured):
     assert not list((root / "data").glob(".*tmp*"))  # atomic writes leave no temporaries
 
 
+@pytest.mark.slow
 def test_measure_cli_against_the_running_stage(rig, tmp_path):
     _, _, p_stage = rig
     out = tmp_path / "cli-scan.npz"
@@ -221,6 +226,7 @@ def _refused(session, kind: str, payload: dict, *fragments: str) -> str:
     return reply["error"]
 
 
+@pytest.mark.slow
 def test_existing_or_pending_dataset_names_are_refused(rig, measured):
     session, root, _ = rig
     before = (root / "data" / "frd.npz").stat().st_mtime_ns
@@ -247,6 +253,7 @@ def test_existing_or_pending_dataset_names_are_refused(rig, measured):
         ("frd", {"name": 7}, "must be a string"),
     ],
 )
+@pytest.mark.slow
 def test_bad_requests_are_refused_at_submit(rig, kind, payload, fragment):
     session, _, _ = rig
     jobs = len(query(session, bus.measure_key(STAGE, "cmd/status"))["jobs"])
@@ -254,6 +261,7 @@ def test_bad_requests_are_refused_at_submit(rig, kind, payload, fragment):
     assert len(query(session, bus.measure_key(STAGE, "cmd/status"))["jobs"]) == jobs  # nothing queued
 
 
+@pytest.mark.slow
 def test_design_with_invalid_filters_is_refused_at_submit_with_a_clear_error(rig):
     session, root, _ = rig
     bad = {
@@ -361,6 +369,7 @@ def test_close_cancels_queued_jobs_without_waiting_for_them(local, monkeypatch):
         service._submit("frd", {"name": "d"})
 
 
+@pytest.mark.slow
 def test_measure_cli_checks_its_output_before_measuring(rig, tmp_path):
     session, _, p_stage = rig
     history = len(query(session, bus.stage_cmd_key(STAGE, "status"))["history"])

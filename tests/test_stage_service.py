@@ -23,6 +23,8 @@ from zenoh_helpers import (
     wait_alive,
 )
 
+pytestmark = pytest.mark.slow  # every test runs stage processes over loopback Zenoh
+
 CONSTANT = bus.PHASES.index("constant")
 
 

@@ -9,6 +9,7 @@ compiler, so an unchanged build costs one hash.
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import os
 import shutil
@@ -49,7 +50,17 @@ _UNITS = {  # name -> SI base-unit exponents
     "Hz": {"s": -1},
     "m/s": {"m": 1, "s": -1},
     "rad/s": {"rad": 1, "s": -1},
+    "1/m": {"m": -1},
+    "rad/m": {"rad": 1, "m": -1},
+    "m/rad": {"m": 1, "rad": -1},
 }
+AUTHOR = "stagehil"
+LICENSE = (
+    "stage model: part of the stagehil distribution; FMI 2.0 headers: 2-clause BSD licence of the "
+    "Modelica Association (documentation/licenses/fmi2-LICENSE.txt)"
+)
+# the sources/ of the FMU (FMI 2.0 source FMU: <SourceFiles> lists the compilation units)
+SOURCE_UNITS = ("stage.c",)
 
 BOOLEAN_SWITCHES = (
     ("floor_on", "floor vibration on"),
@@ -81,16 +92,23 @@ def _vector(group: str, kind: str, values, units, desc: str) -> list[FmuVariable
     return out
 
 
-def _matrix(group: str, kind: str, rows, desc: str, row_label=None) -> list[FmuVariable]:
+def _ratio_unit(num: str, den: str) -> str | None:
+    """Unit of a gain from quantity ``den`` to ``num`` (None = dimensionless)."""
+    if num == den:
+        return None
+    ratios = {("N.m", "N"): "m", ("N", "N.m"): "1/m", ("rad", "m"): "rad/m", ("m", "rad"): "m/rad"}
+    return ratios[(num, den)]
+
+
+def _matrix(group: str, kind: str, rows, desc: str, row_label=None, unit=None) -> list[FmuVariable]:
+    """Entries ``group[i,j]``; ``unit(i, j)`` gives each entry's unit (None: dimensionless)."""
     out = []
     for i, row in enumerate(rows):
         for j, v in enumerate(row):
             rl = row_label(i) if row_label else AXES[i]
-            out.append(
-                FmuVariable(
-                    f"{group}[{i + 1},{j + 1}]", group, kind, float(v), None, f"{desc} ({rl}, {AXES[j]})"
-                )
-            )
+            u = unit(i, j) if unit else None
+            name = f"{group}[{i + 1},{j + 1}]"
+            out.append(FmuVariable(name, group, kind, float(v), u, f"{desc} ({rl}, {AXES[j]})"))
     return out
 
 
@@ -117,8 +135,12 @@ def fmu_variables(params: StageParams) -> list[FmuVariable]:
         "inertia", "fixed", params.inertia, "kg.m2", "principal inertia about the CoG (Jxx, Jyy, Jzz)"
     )
     v += _vector("cog_offset", "fixed", params.cog_offset, "m", "CoG offset from the POC (body x, y, z)")
-    v += _matrix("allocation", "fixed", params.allocation, "applied wrench per commanded wrench")
-    v += _matrix("sensor", "fixed", params.sensor, "measured pose per true pose")
+    force_ratio = lambda i, j: _ratio_unit(_FORCE_UNITS[i], _FORCE_UNITS[j])  # noqa: E731
+    pos_ratio = lambda i, j: _ratio_unit(_POS_UNITS[i], _POS_UNITS[j])  # noqa: E731
+    v += _matrix(
+        "allocation", "fixed", params.allocation, "applied wrench per commanded wrench", unit=force_ratio
+    )
+    v += _matrix("sensor", "fixed", params.sensor, "measured pose per true pose", unit=pos_ratio)
     v += _vector("noise_std", "fixed", params.noise_std, _POS_UNITS, "sensor noise standard deviation")
     v += _vector("mode_freq", "fixed", [m.freq_hz for m in modes], "Hz", "flexible mode frequency")
     v += _vector("mode_damping", "fixed", [m.damping for m in modes], None, "flexible mode relative damping")
@@ -129,7 +151,14 @@ def fmu_variables(params: StageParams) -> list[FmuVariable]:
         "mode_output", "fixed", [m.output for m in modes], "modal deflection at the sensors", mode_label
     )
     v += _vector("floor_freq", "fixed", d.floor.freq_hz, "Hz", "floor vibration frequency")
-    v += _matrix("floor_amplitude", "fixed", d.floor.amplitude, "floor vibration amplitude", floor_label)
+    v += _matrix(
+        "floor_amplitude",
+        "fixed",
+        d.floor.amplitude,
+        "floor vibration amplitude",
+        floor_label,
+        unit=lambda i, j: _FORCE_UNITS[j],
+    )
     v += _scalar(
         "ripple_period", "fixed", d.ripple.period_m, "m", "spatial period of the motor ripple along x"
     )
@@ -219,8 +248,14 @@ def generate_header(params: StageParams, guid: str) -> str:
     return "\n".join(lines)
 
 
-def generate_model_description(params: StageParams, guid: str, version: str) -> str:
-    """Text of ``modelDescription.xml`` (FMI 2.0, co-simulation)."""
+def generate_model_description(
+    params: StageParams, guid: str, version: str, generated_at: str | None = None
+) -> str:
+    """Text of ``modelDescription.xml`` (FMI 2.0, co-simulation; a valid source FMU too).
+
+    ``generated_at``: ``generationDateAndTime`` (ISO 8601 UTC; default now)."""
+    if generated_at is None:
+        generated_at = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     variables = fmu_variables(params)
     root = ET.Element(
         "fmiModelDescription",
@@ -230,6 +265,9 @@ def generate_model_description(params: StageParams, guid: str, version: str) -> 
             "guid": guid,
             "description": "6-DOF FPD scan stage: rigid body + flexible modes, exact ZOH, disturbances",
             "generationTool": "stagehil stagehil.stage.fmu_build",
+            "generationDateAndTime": generated_at,
+            "author": AUTHOR,
+            "license": LICENSE,
             "version": version,
             "variableNamingConvention": "structured",
             "numberOfEventIndicators": "0",
@@ -252,6 +290,9 @@ def generate_model_description(params: StageParams, guid: str, version: str) -> 
             "providesDirectionalDerivative": "false",
         },
     )
+    sources = ET.SubElement(root.find("CoSimulation"), "SourceFiles")
+    for name in SOURCE_UNITS:
+        ET.SubElement(sources, "File", {"name": name})
     units = ET.SubElement(root, "UnitDefinitions")
     for name, exps in _UNITS.items():
         u = ET.SubElement(units, "Unit", {"name": name})
@@ -338,13 +379,17 @@ def _source_files() -> list[Path]:
     return [*files, Path(__file__).resolve(), Path(__file__).resolve().with_name("params.py")]
 
 
+class FmuBuildError(RuntimeError):
+    """The FMU could not be compiled (no gcc, or gcc failed); the message says why."""
+
+
 def _compiler_id() -> str:
     try:
         res = subprocess.run(
             ["gcc", "-dumpfullversion", "-dumpversion"], capture_output=True, text=True, check=True
         )
     except (OSError, subprocess.CalledProcessError) as exc:
-        raise RuntimeError(f"gcc is needed to build the stage FMU: {exc}") from exc
+        raise FmuBuildError(f"gcc is needed to build the stage FMU: {exc}") from exc
     return res.stdout.strip()
 
 
@@ -397,7 +442,7 @@ def _compile_into(work: Path, params: StageParams, digest: str) -> Path:
     res = subprocess.run(cmd, capture_output=True, text=True)
     (work / "build.log").write_text(" ".join(cmd) + "\n" + res.stdout + res.stderr)
     if res.returncode != 0:
-        raise RuntimeError(f"gcc failed building the stage FMU:\n{res.stderr}")
+        raise FmuBuildError(f"gcc failed building the stage FMU:\n{res.stderr}")
     fmu = work / f"{MODEL_IDENTIFIER}.fmu"
     _zip_fmu(
         fmu,
@@ -406,6 +451,8 @@ def _compile_into(work: Path, params: StageParams, digest: str) -> Path:
             f"binaries/{fmi2_platform()}/{MODEL_IDENTIFIER}.so": lib,
             "sources/stage.c": src_dir / "stage.c",
             "sources/stage_params.h": work / "stage_params.h",
+            **{f"sources/{h.name}": h for h in sorted((src_dir / "vendor" / "fmi2").glob("*.h"))},
+            "documentation/licenses/fmi2-LICENSE.txt": src_dir / "vendor" / "fmi2" / "LICENSE.txt",
         },
     )
     return fmu
