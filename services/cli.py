@@ -345,6 +345,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--params", type=Path, default=None, help="stage.toml (default: stage_fmu/stage.toml)"
     )
     fmu_build.set_defaults(func=_cmd_fmu_build)
+
+    from stagehil.stack.cli import add_commands as add_stack_commands
+
+    add_stack_commands(sub)  # router, status, up, compose
     return parser
 
 
