@@ -76,6 +76,27 @@ def _zenoh_message(exc: BaseException) -> str:
     return re.sub(r"\s+at \S+\.rs:\d+\.?", "", text).strip()
 
 
+def _check_endpoint(option: str, endpoint: str) -> None:
+    """Refuse (ValueError) an IP endpoint zenoh would accept and then retry for seconds: a literal
+    address that is not an IPv4/IPv6 address (``tcp/999.1.1.1:7447``). Host names, ports (zenoh
+    refuses bad ones at once) and other protocols are left to zenoh."""
+    import ipaddress
+    import re
+
+    m = re.fullmatch(r"(tcp|udp|tls|quic)/(.*):([^:\]]*)", endpoint.split("#", 1)[0])
+    if not m:
+        return
+    host, where = m.group(2), f"{option} {endpoint}"
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif not re.fullmatch(r"[0-9.]+", host):
+        return  # a host name (or IPv6 without brackets: zenoh decides)
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise ValueError(f"{where}: {host!r} is not a valid IP address") from None
+
+
 def _zenoh_config(command: str, args: argparse.Namespace):
     """``(config, None)`` from the session arguments, or ``(None, exit code 2)`` with the message
     printed: bad endpoints are refused before anything long (an FMU build, a measurement) starts."""
@@ -83,6 +104,9 @@ def _zenoh_config(command: str, args: argparse.Namespace):
     from stagehil import bus
 
     try:
+        for option, endpoints in (("--listen", args.listen), ("--connect", args.connect)):
+            for endpoint in endpoints:
+                _check_endpoint(option, endpoint)
         return bus.zenoh_config(args.mode, tuple(args.listen), tuple(args.connect)), None
     except (ValueError, zenoh.ZError) as exc:
         return None, _error(command, f"bad zenoh endpoint or mode: {_zenoh_message(exc)}", 2)
@@ -142,11 +166,12 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     import json
 
     import zenoh
-    from stagehil.datafile import unwritable_reason
+    from stagehil.dataset import dataset_exists, dataset_name_reason, sidecar_path
     from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
     from stagehil.measure.client import StageClient, StageError
     from stagehil.measure.excitation import default_frd_experiments
     from stagehil.measure.service import check_design
+    from stagehil.safefile import InputLimitError, load_json_file, same_file_reason, unwritable_reason
 
     cmd = f"measure {args.measure_command}"
     if (code := _bad_stage_id(cmd, args.stage)) is not None:
@@ -154,17 +179,30 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     out = args.out
     if out.suffix != ".npz":
         return _error(cmd, f"--out {out}: a dataset is written as .npz (its .json sidecar beside it)", 2)
-    problem = unwritable_reason(out)
-    if problem:
-        return _error(cmd, problem, 2)
+    if (reason := dataset_name_reason(out.stem)) is not None:
+        return _error(cmd, f"--out {out}: {reason}", 2)
+    inputs = [("--filter", args.filter)] if getattr(args, "filter", None) is not None else []
+    for target in (out, sidecar_path(out)):
+        problem = unwritable_reason(target) or same_file_reason(target, inputs)
+        if problem:
+            return _error(cmd, problem, 2)
+    if dataset_exists(out.parent, out.stem) and not args.force:
+        return _error(
+            cmd,
+            f"--out {out}: the dataset exists ({out.name} or {sidecar_path(out).name}); not "
+            f"overwritten without --force",
+            2,
+        )
     design = None
     if getattr(args, "filter", None) is not None:
         try:
-            design = check_design(json.loads(args.filter.read_text()))
+            design = check_design(load_json_file(args.filter))
         except OSError as exc:
             return _error(cmd, f"--filter {args.filter}: {exc.strerror or exc}", 2)
         except json.JSONDecodeError as exc:
             return _error(cmd, f"--filter {args.filter}: not JSON ({exc})", 2)
+        except InputLimitError as exc:
+            return _error(cmd, f"--filter {exc}", 2)
         except ValueError as exc:
             return _error(cmd, f"--filter {args.filter}: {exc}", 2)
     config, code = _zenoh_config(cmd, args)
@@ -194,7 +232,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
             client.close()
     try:
         path = write_dataset(out.parent, out.stem, obj, sidecar)
-    except OSError as exc:
+    except (OSError, ValueError) as exc:
         return _error(cmd, f"--out {out}: could not write the dataset: {exc}", 1)
     print(f"{args.measure_command}: {result.stage_s:.1f} s stage time, {result.wall_s:.1f} s wall -> {path}")
     return 0
@@ -327,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--out", type=Path, required=True, help="dataset .npz (a .json sidecar is written beside it)"
         )
+        p.add_argument("--force", action="store_true", help="overwrite an existing dataset of that name")
         p.add_argument("--timeout", type=float, default=900.0, help="seconds to wait for one experiment")
         p.add_argument("--wait", type=float, default=15.0, help="seconds to wait for the stage to appear")
         _add_zenoh_arguments(p)

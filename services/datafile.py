@@ -7,11 +7,16 @@ named channels. They are saved as ``.npz`` (the keys of ARCHITECTURE.md), MATLAB
 
 from __future__ import annotations
 
+import array
 import csv
-import json
+import io
 import math
-import tempfile
-from collections.abc import Sequence
+import os
+import re
+import struct
+import zipfile
+import zlib
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
@@ -19,8 +24,19 @@ from typing import TextIO
 import numpy as np
 import scipy.io
 from stagehil.axes import AXES
+from stagehil.safefile import (  # noqa: F401  (write_json_atomic, unwritable_reason: re-exported)
+    unwritable_reason,
+    write_atomic,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 FORMATS = (".npz", ".mat", ".csv")
+MAX_INPUT_BYTES_ENV = "STAGEHIL_MAX_INPUT_BYTES"
+DEFAULT_MAX_INPUT_BYTES = 256 << 20  # 256 MiB of array data per file (a 6-DOF FRD of 1e5 lines: 58 MB)
+REAL_KINDS = "iuf"  # numpy dtype kinds accepted for frequencies: no bool, no timedelta, no strings
+NUMERIC_KINDS = "iufc"  # ... and for responses and spectra
+CSV_BYTES_PER_VALUE = 4  # a CSV may be at most max_input_bytes / 4 long: parsing costs more per byte
 
 
 class DataError(ValueError):
@@ -34,7 +50,7 @@ def check_frequency_grid(freq_hz: np.ndarray, source: str, key: str = "freq_hz")
         raise DataError(f"{source}: '{key}' must be 1-D (n_f,), got shape {freq.shape}")
     if freq.size == 0:
         raise DataError(f"{source}: '{key}' is empty")
-    if not np.issubdtype(freq.dtype, np.number) or np.iscomplexobj(freq):
+    if freq.dtype.kind not in REAL_KINDS:
         raise DataError(f"{source}: '{key}' must be real numbers, got dtype {freq.dtype}")
     freq = freq.astype(np.float64)
     bad = np.flatnonzero(~np.isfinite(freq))
@@ -88,8 +104,10 @@ def check_complex_array(
         raise DataError(f"{source}: '{key}' must be 3-D {dims}, got shape {arr.shape}")
     if arr.shape != shape:
         raise DataError(f"{source}: '{key}' has shape {arr.shape}, expected {dims} = {shape}")
-    if not np.issubdtype(arr.dtype, np.number):
-        raise DataError(f"{source}: '{key}' must be numeric, got dtype {arr.dtype}")
+    if arr.dtype.kind not in NUMERIC_KINDS:
+        raise DataError(
+            f"{source}: '{key}' must be numeric (integer, real or complex), got dtype {arr.dtype}"
+        )
     arr = np.array(arr, dtype=np.complex128)
     bad = np.argwhere(~np.isfinite(arr))
     if bad.size:
@@ -107,14 +125,40 @@ def suffix_of(path: Path) -> str:
     return suffix
 
 
-def read_arrays(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
-    """Read ``keys`` from a ``.npz`` or ``.mat`` file; every failure is a DataError naming file and key."""
+def max_input_bytes() -> int:
+    """The cap on the uncompressed bytes a reader loads from one data file: ``$STAGEHIL_MAX_INPUT_BYTES``
+    (an integer number of bytes) or ``DEFAULT_MAX_INPUT_BYTES`` (256 MiB)."""
+    raw = os.environ.get(MAX_INPUT_BYTES_ENV)
+    if raw is None or not raw.strip():
+        return DEFAULT_MAX_INPUT_BYTES
+    try:
+        value = int(raw)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise DataError(f"${MAX_INPUT_BYTES_ENV} must be a positive integer number of bytes, got {raw!r}")
+    return value
+
+
+def _too_large(path: Path, what: str, size: int, cap: int) -> DataError:
+    return DataError(
+        f"{path}: {what} is {size} bytes uncompressed, more than the limit of {cap} bytes "
+        f"(set ${MAX_INPUT_BYTES_ENV} to raise it); refused before reading"
+    )
+
+
+def read_arrays(path: Path, keys: Sequence[str], max_bytes: int | None = None) -> dict[str, np.ndarray]:
+    """Read ``keys`` from a ``.npz`` or ``.mat`` file; every failure is a DataError naming file and key.
+
+    At most ``max_bytes`` (default ``max_input_bytes()``) are decompressed: the sizes the file
+    declares are checked before any array is read, so a decompression bomb is refused at once."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
+    cap = max_input_bytes() if max_bytes is None else max_bytes
     if suffix_of(path) == ".npz":
-        return _read_npz(path, keys)
-    return _read_mat(path, keys)
+        return _read_npz(path, keys, cap)
+    return _read_mat(path, keys, cap)
 
 
 def _missing(path: Path, keys: Sequence[str], found: Sequence[str]) -> None:
@@ -123,7 +167,48 @@ def _missing(path: Path, keys: Sequence[str], found: Sequence[str]) -> None:
         raise DataError(f"{path}: missing key {missing[0]!r} (found {sorted(found)})")
 
 
-def _read_npz(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
+def _check_npz_sizes(path: Path, keys: Sequence[str], cap: int) -> None:
+    """Refuse members whose declared uncompressed size (zip header) or whose ``.npy`` header shape
+    exceeds the cap, or whose header promises more data than the member holds."""
+    try:
+        zf = zipfile.ZipFile(path)
+    except Exception as exc:
+        raise DataError(f"{path}: not a valid .npz file ({_reason(exc)})") from None
+    with zf:
+        total = 0
+        for k in keys:
+            try:
+                info = zf.getinfo(f"{k}.npy")
+            except KeyError:
+                continue  # reported as missing by the caller
+            total += info.file_size
+            if total > cap:
+                raise _too_large(
+                    path,
+                    f"key {k!r}" if total == info.file_size else f"key {k!r} (with the keys before it)",
+                    total,
+                    cap,
+                )
+            try:
+                with zf.open(info) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                    else:
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            except Exception as exc:
+                raise DataError(
+                    f"{path}: key {k!r} cannot be read, the .npz file is damaged ({_reason(exc)})"
+                ) from None
+            declared = math.prod(shape) * dtype.itemsize
+            if declared > info.file_size:
+                raise DataError(
+                    f"{path}: key {k!r} declares shape {shape} of {dtype} ({declared} bytes) but holds "
+                    f"only {info.file_size} bytes: the .npz file is damaged"
+                )
+
+
+def _read_npz(path: Path, keys: Sequence[str], cap: int) -> dict[str, np.ndarray]:
     # A damaged archive can fail in many ways (BadZipFile, zlib.error, EOFError, ValueError,
     # NotImplementedError, OSError, ...), both when opening and when reading a member.
     with open(path, "rb") as fh:
@@ -132,6 +217,7 @@ def _read_npz(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
         raise DataError(f"{path}: not a valid .npz file (it is a single .npy array, not named arrays)")
     if not magic.startswith((b"PK\x03\x04", b"PK\x05\x06")):
         raise DataError(f"{path}: not a valid .npz file (not a zip archive)")
+    _check_npz_sizes(path, keys, cap)
     try:
         data = np.load(path, allow_pickle=False)
     except Exception as exc:
@@ -154,11 +240,86 @@ def _read_npz(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
     return out
 
 
-def _read_mat(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
+NUMERIC_MAT_CLASSES = (
+    "double",
+    "single",
+    "int8",
+    "uint8",
+    "int16",
+    "uint16",
+    "int32",
+    "uint32",
+    "int64",
+    "uint64",
+)
+_MAT_HEADER = 128
+_MI_COMPRESSED = 15
+_MAT_CELL_MAX = 10_000  # names are short cell arrays; scipy allocates a cell array before its data
+
+
+def _mat_uncompressed_size(path: Path, cap: int) -> None:
+    """Walk the top-level elements of a MAT v5 file and decompress every compressed one in bounded
+    chunks, counting bytes: refuse once the total passes ``cap`` (before scipy inflates anything).
+    Files that are not MAT v5 are left to scipy (which refuses them or reads them within their size)."""
+    with open(path, "rb") as fh:
+        head = fh.read(_MAT_HEADER)
+        if len(head) < _MAT_HEADER or head[126:128] not in (b"IM", b"MI"):
+            return
+        order = "<" if head[126:128] == b"IM" else ">"
+        total = 0
+        while len(tag := fh.read(8)) == 8:
+            mdtype, nbytes = struct.unpack(order + "II", tag)
+            if mdtype >> 16:  # small data element: the data is inside the tag
+                continue
+            if mdtype != _MI_COMPRESSED:
+                total += nbytes
+                fh.seek(nbytes + (-nbytes % 8), os.SEEK_CUR)
+            else:
+                inflate, left = zlib.decompressobj(), nbytes
+                try:
+                    while left > 0 and (chunk := fh.read(min(left, 1 << 20))):
+                        left -= len(chunk)
+                        while chunk:
+                            total += len(inflate.decompress(chunk, 1 << 22))
+                            chunk = inflate.unconsumed_tail
+                            if total > cap:
+                                raise _too_large(path, "its data", total, cap)
+                except zlib.error:
+                    return  # damaged: scipy says so
+            if total > cap:
+                raise _too_large(path, "its data", total, cap)
+
+
+def _check_mat_variables(path: Path, keys: Sequence[str], numeric: Sequence[str], cap: int) -> None:
+    """Refuse, from the variable headers alone: too large a declared shape, a non-numeric class
+    (e.g. MATLAB ``logical``) for the keys in ``numeric``, and huge cell arrays."""
+    try:
+        listing = scipy.io.whosmat(path)
+    except Exception:
+        return  # damaged or not a MAT file: loadmat reports it
+    for name, shape, cls in listing:
+        if name not in keys:
+            continue
+        count = math.prod(shape)
+        if count * 16 > cap:
+            raise _too_large(path, f"variable {name!r} (shape {shape})", count * 16, cap)
+        if name in numeric and cls not in NUMERIC_MAT_CLASSES:
+            raise DataError(
+                f"{path}: '{name}' must be numeric (a double or single array), got MATLAB class {cls!r}"
+            )
+        if cls == "cell" and count > _MAT_CELL_MAX:
+            raise DataError(f"{path}: '{name}' is a cell array of {count} names; at most {_MAT_CELL_MAX}")
+
+
+def _read_mat(
+    path: Path, keys: Sequence[str], cap: int, numeric: Sequence[str] | None = None
+) -> dict[str, np.ndarray]:
     # scipy raises MatReadError, OSError, zlib.error, ValueError, TypeError, IndexError, ... on
     # damaged or non-MAT files; MATLAB v7.3 (HDF5) files raise NotImplementedError.
+    _mat_uncompressed_size(path, cap)
+    _check_mat_variables(path, keys, keys[:2] if numeric is None else numeric, cap)
     try:
-        raw = scipy.io.loadmat(path, squeeze_me=True)
+        raw = scipy.io.loadmat(path, squeeze_me=True, variable_names=list(keys))
     except Exception as exc:
         if isinstance(exc, NotImplementedError) and "v7.3" in str(exc):
             raise DataError(
@@ -188,8 +349,10 @@ def mat_array(
     arr = np.asarray(values)
     if arr.ndim >= 3:
         return arr
-    if not np.issubdtype(arr.dtype, np.number):
-        raise DataError(f"{source}: '{key}' must be numeric, got dtype {arr.dtype}")
+    if arr.dtype.kind not in NUMERIC_KINDS:
+        raise DataError(
+            f"{source}: '{key}' must be numeric (integer, real or complex), got dtype {arr.dtype}"
+        )
     n = int(np.prod(shape))
     if arr.size != n:
         raise DataError(
@@ -205,26 +368,25 @@ def names_from_mat(value: np.ndarray) -> list[str]:
     return [str(v).strip() for v in arr.ravel()]
 
 
-def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write arrays to ``.npz`` or ``.mat`` atomically (temp file, then rename)."""
+def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> str:
+    """Write arrays to ``.npz`` or ``.mat`` atomically (``safefile.write_atomic``); returns the sha256."""
     path = Path(path)
-    suffix = suffix_of(path)
-    tmp = path.with_name(f".{path.name}.tmp{suffix}")
-    if suffix == ".npz":
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+    buf = io.BytesIO()
+    if suffix_of(path) == ".npz":
+        np.savez(buf, **arrays)
     else:
         mat = {k: (np.array(v, dtype=object) if v.dtype.kind == "U" else v) for k, v in arrays.items()}
-        scipy.io.savemat(tmp, mat, do_compression=True)
-    tmp.replace(path)
+        scipy.io.savemat(buf, mat, do_compression=True)
+    return write_atomic(path, buf.getvalue())
 
 
 def write_csv(
     path: Path, freq_hz: np.ndarray, values: np.ndarray, rows: Sequence[str], cols: Sequence[str], sep: str
-) -> None:
+) -> str:
     """Write CSV: column ``freq_hz``, then ``<row><sep><col>:re`` and ``...:im`` per channel pair.
 
     Channel pairs are ordered row-major (rows outer, columns inner); ``values`` is (n_f, n_rows, n_cols).
+    Written atomically; returns the sha256 of the file.
     """
     header = ["freq_hz"]
     for r in rows:
@@ -235,13 +397,11 @@ def write_csv(
     table[:, 0] = freq_hz
     table[:, 1::2] = flat.real
     table[:, 2::2] = flat.imag
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(header)
-        writer.writerows([repr(float(v)) for v in row] for row in table)
-    tmp.replace(path)
+    buf = io.StringIO(newline="")
+    writer = csv.writer(buf)
+    writer.writerow(header)
+    writer.writerows([repr(float(v)) for v in row] for row in table)
+    return write_text_atomic(path, buf.getvalue())
 
 
 def read_csv(path: Path, sep: str) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], tuple[str, ...]]:
@@ -252,15 +412,34 @@ def read_csv(path: Path, sep: str) -> tuple[np.ndarray, np.ndarray, tuple[str, .
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
+    limit = max_input_bytes() // CSV_BYTES_PER_VALUE
+    if path.stat().st_size > limit:
+        raise DataError(
+            f"{path}: the CSV file is {path.stat().st_size} bytes, more than the limit of {limit} bytes "
+            f"(${MAX_INPUT_BYTES_ENV} / {CSV_BYTES_PER_VALUE}); refused before reading"
+        )
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
-            lines = _csv_lines(path, fh)
+            records = _csv_lines(path, fh)
+            first = next(records, None)
+            if first is None:
+                raise DataError(f"{path}: empty CSV file")
+            header, rows, cols = _csv_header(path, first[1], sep)
+            flat = array.array("d")  # 8 bytes per value, parsed row by row (bounded memory)
+            for line, cells in records:
+                _csv_row(path, line, cells, header, flat)
     except UnicodeDecodeError as exc:
         raise DataError(f"{path}: not a UTF-8 text CSV file ({exc})") from None
-    if not lines:
-        raise DataError(f"{path}: empty CSV file")
-    header = [h.strip() for h in lines[0][1]]
-    body = lines[1:]
+    if not flat:
+        raise DataError(f"{path}: no data rows (only the header line)")
+    table = np.frombuffer(flat, dtype=np.float64).reshape(-1, len(header))
+    values = (table[:, 1::2] + 1j * table[:, 2::2]).reshape(table.shape[0], len(rows), len(cols))
+    return table[:, 0].copy(), values, rows, cols
+
+
+def _csv_header(path: Path, cells: list[str], sep: str) -> tuple[list[str], tuple[str, ...], tuple[str, ...]]:
+    """The header's column names and the row and column channel names it declares."""
+    header = [h.strip() for h in cells]
     if not header or header[0] != "freq_hz":
         raise DataError(f"{path}: first CSV column must be 'freq_hz', got {header[:1]}")
     if len(header) < 3 or (len(header) - 1) % 2:
@@ -283,48 +462,49 @@ def read_csv(path: Path, sep: str) -> tuple[np.ndarray, np.ndarray, tuple[str, .
     expected = [(r, c) for r in rows for c in cols]
     if pairs != expected:
         raise DataError(f"{path}: CSV channel columns must be row-major over {rows} x {cols}")
-    if not body:
-        raise DataError(f"{path}: no data rows (only the header line)")
-    table = np.empty((len(body), len(header)), dtype=np.float64)
-    for i, (line, cells) in enumerate(body):
-        if len(cells) != len(header):
+    return header, rows, cols
+
+
+def _csv_row(path: Path, line: int, cells: list[str], header: list[str], out: array.array) -> None:
+    """Append one data row's numbers to ``out``; refuse a ragged row or a cell that is not a plain
+    finite decimal number, naming the line and the column."""
+    if len(cells) != len(header):
+        raise DataError(
+            f"{path}: line {line} has {len(cells)} values, expected {len(header)} (one per header column)"
+        )
+    for j, cell in enumerate(cells):
+        text = cell.strip()
+        if not _DECIMAL.fullmatch(text):
+            what = "not finite" if text.lower().lstrip("+-") in _NON_FINITE else "not a number"
             raise DataError(
-                f"{path}: line {line} has {len(cells)} values, expected {len(header)} (one per header column)"
+                f"{path}: line {line}, column {j + 1} ({header[j]!r}): {what}: {cell!r} "
+                f"(plain decimal numbers only, e.g. -1.25e-3)"
             )
-        for j, cell in enumerate(cells):
-            try:
-                table[i, j] = float(cell)
-            except ValueError:
-                raise DataError(
-                    f"{path}: line {line}, column {j + 1} ({header[j]!r}): not a number: {cell!r}"
-                ) from None
-            if not np.isfinite(table[i, j]):
-                raise DataError(f"{path}: line {line}, column {j + 1} ({header[j]!r}): not finite: {cell!r}")
-    values = (table[:, 1::2] + 1j * table[:, 2::2]).reshape(len(body), len(rows), len(cols))
-    return table[:, 0], values, rows, cols
+        value = float(text)
+        if not math.isfinite(value):
+            raise DataError(
+                f"{path}: line {line}, column {j + 1} ({header[j]!r}): not finite: {cell!r} "
+                f"(overflows float64)"
+            )
+        out.append(value)
 
 
-def _csv_lines(path: Path, fh: TextIO) -> list[tuple[int, list[str]]]:
-    """Non-blank CSV records with the 1-based line number each starts on."""
+# a plain decimal number: no digit underscores, hex, inf/nan or other Python literal spellings
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_NON_FINITE = ("nan", "inf", "infinity")
+
+
+def _csv_lines(path: Path, fh: TextIO) -> Iterator[tuple[int, list[str]]]:
+    """Non-blank CSV records with the 1-based line number each starts on (a generator)."""
     reader = csv.reader(fh)
-    out: list[tuple[int, list[str]]] = []
     start = 1
     try:
         for cells in reader:
             if any(c.strip() for c in cells):
-                out.append((start, cells))
+                yield start, cells
             start = reader.line_num + 1
     except csv.Error as exc:
         raise DataError(f"{path}: line {reader.line_num}: malformed CSV ({exc})") from None
-    return out
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write ``data`` as JSON via a temporary file and rename, so a crash never leaves half a file."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)
 
 
 @dataclass(frozen=True)
@@ -347,13 +527,12 @@ def save_container(
     values: np.ndarray,
     rows: Sequence[str],
     cols: Sequence[str],
-) -> None:
-    """Write a container to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically."""
+) -> str:
+    """Write a container to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically; returns the sha256."""
     path = Path(path)
     if suffix_of(path) == ".csv":
-        write_csv(path, freq_hz, values, rows, cols, sep=layout.csv_sep)
-        return
-    write_arrays(
+        return write_csv(path, freq_hz, values, rows, cols, sep=layout.csv_sep)
+    return write_arrays(
         path,
         {
             "freq_hz": freq_hz,
@@ -400,20 +579,3 @@ def json_safe(obj: object) -> object:
     if isinstance(obj, (float, np.floating)):
         return float(obj) if math.isfinite(obj) else None
     return obj
-
-
-def unwritable_reason(path: Path) -> str | None:
-    """None if ``path`` can be written, else why not (checked before a long computation)."""
-    parent = Path(path).resolve().parent
-    if parent.exists() and not parent.is_dir():
-        return f"{path}: {parent} is not a directory"
-    if not parent.is_dir():
-        return f"{path}: the directory {parent} does not exist"
-    # try it: os.access says yes to root everywhere, also where no file can be created (a read-only
-    # mount, sysfs, an NFS root squash)
-    try:
-        with tempfile.NamedTemporaryFile(dir=parent, prefix=".stagehil-probe-"):
-            pass
-    except OSError as exc:
-        return f"{path}: the directory {parent} is not writable ({exc.strerror})"
-    return None

@@ -16,6 +16,7 @@ import scipy.linalg
 import scipy.signal
 from stagehil.axes import AXES
 from stagehil.frd import FRD
+from stagehil.safefile import write_text_atomic
 from stagehil.spectra import Spectra
 
 EXAMPLE_AXES = ("x", "theta_y")
@@ -222,5 +223,5 @@ def write_example(directory: Path | str, seed: int = 0) -> dict[str, Path]:
     paths = {"frd": out / "frd.npz", "spectra": out / "spectra.npz", "config": out / "design.toml"}
     frd.save(paths["frd"])
     spectra.save(paths["spectra"])
-    paths["config"].write_text(EXAMPLE_CONFIG)
+    write_text_atomic(paths["config"], EXAMPLE_CONFIG)
     return paths

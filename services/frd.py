@@ -143,9 +143,9 @@ class FRD:
 
     # --- files -------------------------------------------------------------------------------
 
-    def save(self, path: Path | str) -> None:
-        """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically."""
-        save_container(path, LAYOUT, self.freq_hz, self.response, self.outputs, self.inputs)
+    def save(self, path: Path | str) -> str:
+        """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically; returns the file's sha256."""
+        return save_container(path, LAYOUT, self.freq_hz, self.response, self.outputs, self.inputs)
 
     @classmethod
     def load(cls, path: Path | str) -> FRD:

@@ -94,9 +94,9 @@ class Spectra:
             )
         return Spectra(self.freq_hz[keep], self.spectra[keep], self.outputs, self.regions, self.source)
 
-    def save(self, path: Path | str) -> None:
-        """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically."""
-        save_container(path, LAYOUT, self.freq_hz, self.spectra, self.outputs, self.regions)
+    def save(self, path: Path | str) -> str:
+        """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically; returns the file's sha256."""
+        return save_container(path, LAYOUT, self.freq_hz, self.spectra, self.outputs, self.regions)
 
     @classmethod
     def load(cls, path: Path | str) -> Spectra:

@@ -8,11 +8,21 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from stagehil.datafile import DataError, unwritable_reason, write_json_atomic
+from stagehil.datafile import DataError
+from stagehil.dataset import check_sidecar
 from stagehil.design.ccp import Iterate
 from stagehil.design.config import ConfigError, load_config
 from stagehil.design.engine import design
+from stagehil.design.inputs import check_inputs
 from stagehil.frd import FRD
+from stagehil.safefile import (
+    InputLimitError,
+    load_json_file,
+    same_file_reason,
+    unwritable_reason,
+    write_json_atomic,
+    write_text_atomic,
+)
 from stagehil.spectra import Spectra
 
 
@@ -29,7 +39,8 @@ def run_design(
     frd_paths: Sequence[Path], spectra_path: Path, config_path: Path, out: Path, quiet: bool = False
 ) -> int:
     """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input)."""
-    problem = unwritable_reason(out)
+    inputs = [("--frd", p) for p in frd_paths] + [("--spectra", spectra_path), ("--config", config_path)]
+    problem = unwritable_reason(out) or same_file_reason(out, inputs)
     if problem:
         print(f"stagehil design: error: {problem}", file=sys.stderr)
         return 2
@@ -37,6 +48,9 @@ def run_design(
         frds = [FRD.load(p) for p in frd_paths]
         spectra = Spectra.load(spectra_path)
         config = load_config(config_path)
+        for path in [*frd_paths, spectra_path]:
+            check_sidecar(path)
+        check_inputs(frds, spectra, config)
         if not quiet:
             print(
                 f"design: {config.objective}, band {config.band_hz[0]}-{config.band_hz[1]} Hz, "
@@ -49,7 +63,14 @@ def run_design(
     except (DataError, ConfigError, ValueError) as exc:
         print(f"stagehil design: error: {exc}", file=sys.stderr)
         return 2
-    write_json_atomic(out, result.to_json())
+    except MemoryError:
+        print("stagehil design: error: out of memory (the input data is too large)", file=sys.stderr)
+        return 2
+    try:
+        write_json_atomic(out, result.to_json())
+    except OSError as exc:
+        print(f"stagehil design: error: {out}: could not write the result ({exc})", file=sys.stderr)
+        return 1
     print("RMS errors over all regions in nm (translations) and nrad (rotations):")
     print(result.table(unit_scale=1e9))
     for name, cert in result.stability.items():
@@ -94,19 +115,26 @@ def run_export(
             file=sys.stderr,
         )
         return 2
-    for path in (json_out, header_out):
-        problem = unwritable_reason(path) if path is not None else None
+    outputs = [(opt, p) for opt, p in (("--json", json_out), ("--header", header_out)) if p is not None]
+    if len(outputs) == 2 and Path(json_out).resolve() == Path(header_out).resolve():
+        print(f"stagehil filters export: error: --json and --header are both {json_out}", file=sys.stderr)
+        return 2
+    for _, path in outputs:
+        problem = unwritable_reason(path) or same_file_reason(path, [("--design", design_path)])
         if problem:
             print(f"stagehil filters export: error: {problem}", file=sys.stderr)
             return 2
     try:
-        bank = formats.read_design(json.loads(Path(design_path).read_text()), which)
+        bank = formats.read_design(load_json_file(design_path), which)
         dbank = discretize(bank, sample_rate_hz)
     except OSError as exc:
         print(f"{where}: {exc.strerror}", file=sys.stderr)
         return 2
     except json.JSONDecodeError as exc:
         print(f"{where}: not JSON ({exc})", file=sys.stderr)
+        return 2
+    except InputLimitError as exc:
+        print(f"stagehil filters export: error: {exc}", file=sys.stderr)
         return 2
     except formats.UncertifiedBankError as exc:
         print(
@@ -121,10 +149,14 @@ def run_export(
         print(
             f"{axis}: {len(bank.filters[axis])} sections, max |F_d - F_c| / |F_c| on {lo}-{hi} Hz = {dev:.3g}"
         )
-    if json_out is not None:
-        write_json_atomic(json_out, dbank.to_json())
-        print(f"coefficients -> {json_out}")
-    if header_out is not None:
-        Path(header_out).write_text(dbank.c_header())
-        print(f"C header -> {header_out}")
+    try:
+        if json_out is not None:
+            write_json_atomic(json_out, dbank.to_json())
+            print(f"coefficients -> {json_out}")
+        if header_out is not None:
+            write_text_atomic(header_out, dbank.c_header())
+            print(f"C header -> {header_out}")
+    except OSError as exc:
+        print(f"stagehil filters export: error: could not write ({exc})", file=sys.stderr)
+        return 1
     return 0

@@ -28,6 +28,7 @@ from typing import Any
 
 from stagehil.axes import AXES
 from stagehil.design.metrics import SCALINGS
+from stagehil.safefile import InputLimitError, load_toml_file
 
 OBJECTIVES = ("frobenius", "row-l1")
 
@@ -266,9 +267,11 @@ def load_config(path: Path | str) -> DesignConfig:
     if not path.is_file():
         raise ConfigError(f"{path}: no such file")
     try:
-        data = tomllib.loads(path.read_text())
+        data = load_toml_file(path)  # bounded size and nesting depth; a UTF-8 BOM is accepted
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not a UTF-8 text file ({exc})") from None
+    except InputLimitError as exc:
+        raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     return config_from_dict(data, str(path))

@@ -2,20 +2,20 @@
 (an 8-region scan), and the dataset files they produce.
 
 A dataset is a ``.npz`` in the foundation's format plus a JSON sidecar (same name, ``.json``)
-saying how it was measured. Both are written atomically (temporary file, then rename).
+saying how it was measured, published as one unit (see ``stagehil.dataset``).
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from stagehil import dataset
 from stagehil.axes import AXES
-from stagehil.datafile import write_json_atomic
+from stagehil.dataset import publish_dataset
 from stagehil.frd import FRD
 from stagehil.measure.client import StageClient, StageError, experiment_name
 from stagehil.measure.frd import FRDEstimate, estimate_frd
@@ -129,15 +129,11 @@ def _describe(bank: dict | None) -> str:
 
 
 def write_dataset(directory: Path, name: str, obj: FRD | Spectra, sidecar: dict) -> Path:
-    """Write ``<directory>/<name>.npz`` and its ``.json`` sidecar atomically; returns the npz path."""
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"{name}.npz"
-    obj.save(path)
-    write_json_atomic(path.with_suffix(".json"), {**sidecar, "file": path.name, "created": time.time()})
-    return path
+    """Publish ``<directory>/<name>.npz`` and its ``.json`` sidecar (``stagehil.dataset``: the npz
+    first, then the sidecar carrying its sha256); returns the npz path."""
+    return publish_dataset(directory, name, obj, sidecar)
 
 
 def load_sidecar(path: Path) -> dict:
-    """The sidecar of a dataset ``.npz``."""
-    return json.loads(Path(path).with_suffix(".json").read_text())
+    """The sidecar of a dataset ``.npz``, verified against the npz's digest (DataError otherwise)."""
+    return dataset.load_sidecar(path)

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from stagehil.axes import AXES
+from stagehil.safefile import write_atomic
 from stagehil.stage.params import StageParams, default_params_path, load_stage_params, stage_fmu_dir
 
 MODEL_IDENTIFIER = "stage"
@@ -489,6 +490,6 @@ def build_fmu(out: Path | None = None, params: Path | None = None, *, cache_dir:
         if out.is_dir() or out.suffix != ".fmu":
             out = out / fmu.name
         out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(fmu, out)
+        write_atomic(out, fmu.read_bytes())  # never through a symlink planted at out
         return out
     return fmu

@@ -1,0 +1,108 @@
+"""Checks of loaded design inputs that the containers cannot make alone: data whose numbers make the
+design meaningless or overflow, refused with the file, the key and the first offending index.
+
+Bounds (documented in the README):
+
+- ``I + G`` must be invertible on every line of every FRD: condition number below
+  ``MAX_CONDITION`` (the baseline loop's ``S0 = (I + G)^-1`` and the certificate's
+  ``T = (I + G)^-1 G`` are evaluated on the whole band);
+- ``G`` is the dimensionless loop gain (``e -> y``): every ``|G_ij| <= MAX_LOOP_GAIN`` (beyond,
+  products and squares in the LP overflow), and on the objective band every designed axis'
+  ``|G_kk| >= MIN_DESIGN_LOOP_GAIN`` (a filter acting through a smaller gain needs ``rho ~ 1/|G|``);
+- spectra: every output's peak ``|E|`` (over lines and regions) in ``[MIN_SPECTRUM, MAX_SPECTRUM]``
+  (the design squares and inverts them), no output and no region that is zero everywhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from stagehil.datafile import DataError
+from stagehil.design.config import DesignConfig
+from stagehil.frd import FRD
+from stagehil.spectra import Spectra
+
+MAX_CONDITION = 1e12
+MAX_LOOP_GAIN = 1e12
+MIN_DESIGN_LOOP_GAIN = 1e-6
+MIN_SPECTRUM = 1e-60
+MAX_SPECTRUM = 1e60
+
+
+def check_frd(frd: FRD) -> None:
+    """Refuse an FRD with ``|G_ij| > MAX_LOOP_GAIN`` anywhere or ``I + G`` (nearly) singular on any line."""
+    mag = np.abs(frd.response)
+    big = np.argwhere(mag > MAX_LOOP_GAIN)
+    if big.size:
+        k, i, j = (int(v) for v in big[0])
+        raise DataError(
+            f"{frd.source}: 'response' index ({k}, {i}, {j}) ({frd.freq_hz[k]} Hz, {frd.outputs[i]}/"
+            f"{frd.inputs[j]}): |G| = {mag[k, i, j]:.3g} > {MAX_LOOP_GAIN:g}; G is the dimensionless "
+            f"loop gain e -> y and the design would overflow"
+        )
+    with np.errstate(all="ignore"):
+        cond = np.linalg.cond(np.eye(len(frd.outputs)) + frd.response)
+    bad = np.flatnonzero(~(cond < MAX_CONDITION))
+    if bad.size:
+        k = int(bad[0])
+        raise DataError(
+            f"{frd.source}: 'response' line {k} ({frd.freq_hz[k]} Hz): I + G is singular (condition "
+            f"number {cond[k]:.3g} >= {MAX_CONDITION:g}); the baseline loop must be stable with "
+            f"S0 = (I + G)^-1 finite on every line"
+        )
+
+
+def check_design_loop_gain(frd: FRD, config: DesignConfig) -> None:
+    """Refuse a designed axis whose ``|G_kk|`` on the objective band is below ``MIN_DESIGN_LOOP_GAIN``."""
+    lo, hi = config.band_hz
+    lines = np.flatnonzero((frd.freq_hz >= lo) & (frd.freq_hz <= hi))
+    for name in config.axes:
+        if name not in frd.outputs:
+            continue  # the engine names a config axis missing from the FRD
+        k = frd.outputs.index(name)
+        g = np.abs(frd.response[lines, k, k])
+        small = np.flatnonzero(g < MIN_DESIGN_LOOP_GAIN)
+        if small.size:
+            line = int(lines[small[0]])
+            raise DataError(
+                f"{frd.source}: 'response' index ({line}, {k}, {k}) ({frd.freq_hz[line]} Hz, axis "
+                f"{name}): |G_kk| = {g[small[0]]:.3g} < {MIN_DESIGN_LOOP_GAIN:g} on the design band "
+                f"{config.band_hz} Hz; a resonant filter cannot act through so small a loop gain "
+                f"(is the file the open loop e -> y?)"
+            )
+
+
+def check_spectra(spectra: Spectra) -> None:
+    """Refuse spectra with an output or a region that is zero everywhere, or an output whose peak
+    magnitude is outside ``[MIN_SPECTRUM, MAX_SPECTRUM]``."""
+    mag = np.abs(spectra.spectra)  # (n_f, n_y, n_e)
+    for e in np.flatnonzero(~mag.any(axis=(0, 1))):
+        raise DataError(
+            f"{spectra.source}: 'spectra' is zero for region {spectra.regions[e]!r} (index {e}) on "
+            f"every output and line: no error measured in that region"
+        )
+    peak = mag.max(axis=(0, 2))  # (n_y,)
+    for i, p in enumerate(peak):
+        name = spectra.outputs[i]
+        if p == 0:
+            raise DataError(
+                f"{spectra.source}: 'spectra' is zero for output {name!r} (index {i}) in every region "
+                f"and line: no error measured on that axis"
+            )
+        if not MIN_SPECTRUM <= p <= MAX_SPECTRUM:
+            k, e = np.unravel_index(int(np.argmax(mag[:, i, :])), mag[:, i, :].shape)
+            raise DataError(
+                f"{spectra.source}: 'spectra' for output {name!r} (index {i}) peaks at {p:.3g} (index "
+                f"({k}, {i}, {e})), outside [{MIN_SPECTRUM:g}, {MAX_SPECTRUM:g}]: the design squares and "
+                f"inverts these values, which would {'underflow' if p < MIN_SPECTRUM else 'overflow'}"
+            )
+
+
+def check_inputs(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> None:
+    """All of the above, for every FRD (the loop-gain floor for the nominal one, which the objective uses)."""
+    for frd in frds:
+        check_frd(frd)
+    if frds:
+        check_design_loop_gain(frds[0], config)
+    check_spectra(spectra)
