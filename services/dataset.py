@@ -117,4 +117,3 @@ def dataset_exists(directory: Path | str, name: str) -> bool:
     """True if either file of dataset ``name`` exists in ``directory`` (also a dangling symlink)."""
     d = Path(directory)
     return any(p.exists() or p.is_symlink() for p in (d / f"{name}.npz", d / f"{name}.json"))
-

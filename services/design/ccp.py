@@ -1,5 +1,5 @@
 """The iterative convex optimization of the journal paper (Algorithm 1): the concave-convex
-procedure (CCP), each step a linear program (plus cones for the optional lower bound).
+procedure (CCP), each step a linear program (plus cones for the optional upper bound).
 
 Decision variables: the numerator coefficients ``rho`` of every designed axis, stacked axis after
 axis as ``[rho1_1, rho2_1, rho1_2, ...]`` (``stagehil.filters`` ordering). With ``phi_j`` the
@@ -67,7 +67,7 @@ class LoopConstraints:
     g: np.ndarray  # G_jj (n_c,)
     phi: np.ndarray  # basis (n_c, p_j)
     ws: np.ndarray  # |w_s| (n_c,)
-    wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without a lower bound
+    wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without an upper bound (v_u)
 
 
 def sensitivity_weights(g: np.ndarray, v_s: float, v_u: float | None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -150,7 +150,7 @@ class DesignProblem:
                 ),
             ]
             if loop.wu is not None:
-                checks.append(("lower bound |1 + G F| <= |w_u|", loop.wu - np.abs(z), loop.ws, "|w_u|"))
+                checks.append(("upper bound |1 + G F| <= |w_u| (v_u)", loop.wu - np.abs(z), loop.ws, "|w_u|"))
             for what, margin, ref, bound in checks:
                 i = int(np.argmin(margin / ref))
                 if margin[i] < 0:
@@ -208,7 +208,7 @@ class DesignProblem:
                 M[:, 0, sl] = np.real(gphi[keep])
                 M[:, 1, sl] = np.imag(gphi[keep])
                 m = np.stack([np.real(z0[keep]), np.imag(z0[keep])], axis=1)
-                cones.append(ConeBlock(f"lower bound {name} FRD {loop.frd}", M, m, loop.wu[keep]))
+                cones.append(ConeBlock(f"upper bound (v_u) {name} FRD {loop.frd}", M, m, loop.wu[keep]))
         box = np.zeros((2 * n, n + 1))
         box[:n, :n], box[n:, :n] = np.eye(n), -np.eye(n)
         rows.append(RowBlock("box", box, np.full(2 * n, _BOX), keep_all=True))

@@ -4,7 +4,7 @@ Written directly from the papers' equations (complex affine expressions, no scal
 set), it is slow by design: the tests use it to check that the working-set Clarabel solver of
 ``stagehil.design.lp`` reaches the same optimum, and ``benchmarks/bench_design.py`` uses it as
 the "rebuild the cvxpy problem every iteration" baseline. Both objectives and the optional
-lower-bound cones are covered.
+upper-bound (v_u) cones are covered.
 """
 
 from __future__ import annotations

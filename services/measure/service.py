@@ -13,16 +13,19 @@ Each dataset is written to ``<data_dir>/<name>.npz`` + ``.json`` sidecar and ann
 batches, a refused command) is reported in ``status`` with its reason; nothing partial is written.
 
 A request is refused at once (``{"ok": false, "error": ...}``) for a ``name`` that is not a plain
-file name (a non-empty string without ``/`` or ``\\``, not starting with ``.``), a name already
-taken (``<name>.npz`` exists, or a queued or running job has it: nothing is overwritten), or a
-``design`` that is not a JSON object of format ``stagehil.design/1``. Every request gets a reply,
-also when the service fails unexpectedly (the traceback goes to its log). Non-finite numbers are
-sent and written as JSON ``null``.
+file name (a non-empty string without ``/``, ``\\`` or control characters, not starting with ``.``,
+at most 251 bytes), a name already taken (``<name>.npz`` or ``<name>.json`` exists, or a queued or
+running job has it: nothing is overwritten), or a ``design`` that is not a JSON object of format
+``stagehil.design/1``. Every request gets a reply, also when the service fails unexpectedly (the
+traceback goes to its log). Non-finite numbers are sent and written as JSON ``null``.
+
+Jobs are persisted in a journal in the data directory (``stagehil.measure.journal``): after a
+restart, jobs the previous process left queued or running are ``failed`` with the reason
+``service restarted``, and job ids are never reused.
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import queue
 import threading
@@ -32,9 +35,12 @@ from pathlib import Path
 
 from stagehil import bus, formats
 from stagehil.datafile import json_safe
+from stagehil.dataset import dataset_exists, dataset_name_reason
 from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
 from stagehil.measure.client import StageClient
 from stagehil.measure.excitation import default_frd_experiments
+from stagehil.measure.journal import JobJournal
+from stagehil.safefile import MAX_DEPTH, nesting_depth
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
@@ -42,11 +48,11 @@ ACTIVE = ("queued", "running")
 
 
 def check_name(name: object) -> str:
-    """A dataset name from a request: a plain file name; raises ValueError otherwise."""
-    if not isinstance(name, str):
-        raise ValueError(f"dataset name must be a string, got {type(name).__name__}")
-    if not name or "/" in name or "\\" in name or "\0" in name or name.startswith("."):
-        raise ValueError(f"invalid dataset name {name!r}: no '/', '\\' or leading '.'")
+    """A dataset name from a request: a plain file name (``stagehil.dataset.dataset_name_reason``:
+    no path, leading '.', control characters, at most 251 bytes); raises ValueError otherwise."""
+    reason = dataset_name_reason(name)
+    if reason:
+        raise ValueError(reason)
     return name
 
 
@@ -69,6 +75,21 @@ class Job:
     path: str | None = None
     error: str | None = None
     summary: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Job:
+        """A job from its journal record (``to_dict``'s keys; the rest is its summary)."""
+        known = ("job", "kind", "name", "state", "path", "error")
+        return cls(
+            d["job"],
+            str(d.get("kind")),
+            str(d.get("name")),
+            None,
+            str(d.get("state")),
+            d.get("path"),
+            d.get("error"),
+            {k: v for k, v in d.items() if k not in known},
+        )
 
     def to_dict(self) -> dict:
         return {
@@ -97,7 +118,10 @@ class MeasureService:
         self._all: dict[str, Job] = {}
         self._lock = threading.Lock()  # guards _all, every Job's fields and _stopping
         self._stopping = False
-        self._counter = itertools.count(1)
+        self._journal = JobJournal(self.data_dir)  # jobs of earlier runs; ids continue after them
+        for record in self._journal.jobs:
+            job = Job.from_dict(record)
+            self._all[job.id] = job
         self._notices = session.declare_publisher(bus.measure_key(stage_id, "datasets"))
         self._queryables = [
             session.declare_queryable(bus.measure_key(stage_id, f"cmd/{c}"), self._handler(c))
@@ -116,6 +140,7 @@ class MeasureService:
             for job in self._all.values():
                 if job.state == "queued":
                     job.state, job.error = "cancelled", "the measurement service stopped"
+                    self._persist(job)
         self._jobs.put(None)
         self._worker.join(2.0)
         self._token.undeclare()
@@ -133,6 +158,8 @@ class MeasureService:
                 reply = self._status() if command == "status" else self._submit(command, request)
             except ValueError as exc:
                 reply = {"ok": False, "error": f"{command}: {exc}"}
+            except RecursionError:
+                reply = {"ok": False, "error": f"{command}: the request is nested too deeply to parse"}
             except Exception as exc:  # every query gets an answer: the caller must not wait in vain
                 log.exception("%s request failed", command)
                 reply = {"ok": False, "error": f"{command}: internal error: {exc!r}"}
@@ -149,10 +176,12 @@ class MeasureService:
         return handle
 
     def _submit(self, kind: str, request: dict) -> dict:
+        if nesting_depth(request) > MAX_DEPTH:
+            raise ValueError(f"the request is nested more than {MAX_DEPTH} levels deep")
         if kind == "frd" and request.get("design") is not None:
             raise ValueError("the FRD is measured without filters (G excludes F): no design")
         design = check_design(request.get("design"))
-        n = next(self._counter)
+        n = self._journal.new_number()
         name = request.get("name")
         name = check_name(name if name is not None else f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
         job = Job(f"{kind}-{n}", kind, name, design=design)
@@ -164,11 +193,12 @@ class MeasureService:
                 raise ValueError(
                     f"dataset name {name!r} is taken by job {taken[0]} ({self._all[taken[0]].state})"
                 )
-            if (self.data_dir / f"{name}.npz").exists():
+            if dataset_exists(self.data_dir, name):
                 raise ValueError(
                     f"dataset {name!r} exists in {self.data_dir}; not overwritten, choose another name"
                 )
             self._all[job.id] = job
+            self._persist(job)
             self._jobs.put(job)
             return {"ok": True, **job.to_dict()}
 
@@ -190,8 +220,10 @@ class MeasureService:
                 if self._stopping or job.state != "queued":
                     if job.state == "queued":
                         job.state, job.error = "cancelled", "the measurement service stopped"
+                        self._persist(job)
                     continue
                 job.state = "running"
+                self._persist(job)
             try:
                 if job.kind == "frd":
                     result = measure_frd(self.client, default_frd_experiments(), self.timeout_s)
@@ -203,6 +235,7 @@ class MeasureService:
                 with self._lock:
                     job.summary = json_safe({"stage_s": result.stage_s, "wall_s": result.wall_s})
                     job.path, job.state = str(path), "done"
+                    self._persist(job)
                 self._notices.put(
                     bus.encode_json({"job": job.id, "kind": job.kind, "name": job.name, "path": job.path})
                 )
@@ -210,6 +243,14 @@ class MeasureService:
                 log.exception("job %s failed", job.id)
                 with self._lock:
                     job.state, job.error = "failed", str(exc) or repr(exc)
+                    self._persist(job)
+
+    def _persist(self, job: Job) -> None:
+        """Record ``job`` in the journal (a failing disk is logged, it does not stop the service)."""
+        try:
+            self._journal.record(job.to_dict())
+        except OSError:
+            log.exception("job %s: the journal %s could not be written", job.id, self._journal.path)
 
 
 def serve(
