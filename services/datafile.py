@@ -182,13 +182,10 @@ def _check_npz_sizes(path: Path, keys: Sequence[str], cap: int) -> None:
             except KeyError:
                 continue  # reported as missing by the caller
             total += info.file_size
+            if info.file_size > cap:
+                raise _too_large(path, f"key {k!r}", info.file_size, cap)
             if total > cap:
-                raise _too_large(
-                    path,
-                    f"key {k!r}" if total == info.file_size else f"key {k!r} (with the keys before it)",
-                    total,
-                    cap,
-                )
+                raise _too_large(path, f"the keys {list(keys)}", total, cap)
             try:
                 with zf.open(info) as fh:
                     version = np.lib.format.read_magic(fh)
