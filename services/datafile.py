@@ -25,6 +25,7 @@ import numpy as np
 import scipy.io
 from stagehil.axes import AXES
 from stagehil.safefile import (  # noqa: F401  (write_json_atomic, unwritable_reason: re-exported)
+    unreadable_reason,
     unwritable_reason,
     write_atomic,
     write_json_atomic,
@@ -153,8 +154,8 @@ def read_arrays(path: Path, keys: Sequence[str], max_bytes: int | None = None) -
     At most ``max_bytes`` (default ``max_input_bytes()``) are decompressed: the sizes the file
     declares are checked before any array is read, so a decompression bomb is refused at once."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such file")
+    if (reason := unreadable_reason(path)) is not None:
+        raise DataError(reason)
     cap = max_input_bytes() if max_bytes is None else max_bytes
     if suffix_of(path) == ".npz":
         return _read_npz(path, keys, cap)
@@ -407,8 +408,8 @@ def read_csv(path: Path, sep: str) -> tuple[np.ndarray, np.ndarray, tuple[str, .
     Errors name the file and, for the data, the 1-based line number (the header is line 1).
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such file")
+    if (reason := unreadable_reason(path)) is not None:
+        raise DataError(reason)
     limit = max_input_bytes() // CSV_BYTES_PER_VALUE
     if path.stat().st_size > limit:
         raise DataError(
@@ -470,7 +471,7 @@ def _csv_row(path: Path, line: int, cells: list[str], header: list[str], out: ar
             f"{path}: line {line} has {len(cells)} values, expected {len(header)} (one per header column)"
         )
     for j, cell in enumerate(cells):
-        text = cell.strip()
+        text = cell.strip(" \t\r\n")  # ASCII blanks only: no-break and other Unicode spaces are refused
         if not _DECIMAL.fullmatch(text):
             what = "not finite" if text.lower().lstrip("+-") in _NON_FINITE else "not a number"
             raise DataError(
@@ -549,7 +550,10 @@ def load_container(path: Path | str, layout: FileLayout) -> tuple[np.ndarray, np
         freq, values, rows, cols = read_csv(path, sep=layout.csv_sep)
         return freq, values, rows, cols, src
     data = read_arrays(path, ("freq_hz", layout.values_key, layout.rows_key, layout.cols_key))
-    freq = check_frequency_grid(np.atleast_1d(data["freq_hz"]), src)
+    freq = data["freq_hz"]
+    if path.suffix.lower() == ".mat":  # MATLAB drops singleton dimensions: one line is a scalar
+        freq = np.atleast_1d(freq)
+    freq = check_frequency_grid(freq, src)
     rows = check_names(names_from_mat(data[layout.rows_key]), src, layout.rows_key)
     cols = check_names(
         names_from_mat(data[layout.cols_key]), src, layout.cols_key, axes_only=layout.cols_are_axes

@@ -16,9 +16,11 @@ file; a ``RecursionError`` never escapes.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
+import stat
 import tempfile
 import tomllib
 from collections.abc import Iterable
@@ -157,10 +159,43 @@ def unwritable_reason(path: Path | str) -> str | None:
     if path.is_dir():
         return f"{path}: is a directory (give a file name)"
     try:
+        mode = os.lstat(path).st_mode
+    except OSError:
+        mode = None
+    if mode is not None and not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
+        return f"{path}: exists and is not a regular file ({_kind(mode)}); refused"
+    try:
         with tempfile.NamedTemporaryFile(dir=parent, prefix=TEMP_PREFIX, suffix=TEMP_SUFFIX):
             pass
     except OSError as exc:
         return f"{path}: the directory {parent} is not writable ({exc.strerror})"
+    return None
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a plain file"
+
+
+def unreadable_reason(path: Path | str) -> str | None:
+    """None if ``path`` is a regular file (after symlinks), else why it cannot be read as an input
+    file (missing, a symlink loop, a name too long, a directory, a FIFO or a device: reading those
+    could block or never end)."""
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        if exc.errno == errno.ENOENT:
+            return f"{path}: no such file"
+        return f"{path}: cannot be opened ({exc.strerror})"
+    if not stat.S_ISREG(st.st_mode):
+        return f"{path}: not a regular file ({_kind(st.st_mode)})"
     return None
 
 

@@ -28,7 +28,7 @@ from typing import Any
 
 from stagehil.axes import AXES
 from stagehil.design.metrics import SCALINGS
-from stagehil.safefile import InputLimitError, load_toml_file
+from stagehil.safefile import InputLimitError, load_toml_file, unreadable_reason
 
 OBJECTIVES = ("frobenius", "row-l1")
 
@@ -264,8 +264,8 @@ def _config_from_dict(data: Any) -> DesignConfig:
 def load_config(path: Path | str) -> DesignConfig:
     """Read and validate a ``design.toml``."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such file")
+    if (reason := unreadable_reason(path)) is not None:
+        raise ConfigError(reason)
     try:
         data = load_toml_file(path)  # bounded size and nesting depth; a UTF-8 BOM is accepted
     except tomllib.TOMLDecodeError as exc:

@@ -4,11 +4,13 @@ design meaningless or overflow, refused with the file, the key and the first off
 Bounds (documented in the README):
 
 - ``I + G`` must be invertible on every line of every FRD: condition number below
-  ``MAX_CONDITION`` (the baseline loop's ``S0 = (I + G)^-1`` and the certificate's
-  ``T = (I + G)^-1 G`` are evaluated on the whole band);
+  ``MAX_CONDITION`` and smallest singular value at least ``MIN_RETURN_DIFFERENCE`` (the baseline
+  loop's ``S0 = (I + G)^-1`` and the certificate's ``T = (I + G)^-1 G`` are evaluated on the
+  whole band);
 - ``G`` is the dimensionless loop gain (``e -> y``): every ``|G_ij| <= MAX_LOOP_GAIN`` (beyond,
   products and squares in the LP overflow), and on the objective band every designed axis'
   ``|G_kk| >= MIN_DESIGN_LOOP_GAIN`` (a filter acting through a smaller gain needs ``rho ~ 1/|G|``);
+- at most ``MAX_RESONANCES_PER_AXIS`` resonances per axis;
 - spectra: every output's peak ``|E|`` (over lines and regions) in ``[MIN_SPECTRUM, MAX_SPECTRUM]``
   (the design squares and inverts them), no output and no region that is zero everywhere.
 """
@@ -24,10 +26,22 @@ from stagehil.frd import FRD
 from stagehil.spectra import Spectra
 
 MAX_CONDITION = 1e12
+MIN_RETURN_DIFFERENCE = 1e-6  # smallest singular value of I + G: |S0| <= 1e6
 MAX_LOOP_GAIN = 1e12
 MIN_DESIGN_LOOP_GAIN = 1e-6
 MIN_SPECTRUM = 1e-60
 MAX_SPECTRUM = 1e60
+MAX_RESONANCES_PER_AXIS = 50  # the journal uses 5; each adds 2 LP variables and a grid block per FRD
+
+
+def check_config_size(config: DesignConfig) -> None:
+    """Refuse more than ``MAX_RESONANCES_PER_AXIS`` resonances on an axis (explicit or ``auto``):
+    the LP and the certification grid grow with them, a huge bank would run for hours."""
+    for name, axis in config.axes.items():
+        n = axis.n_resonances if axis.auto else len(axis.resonances_hz)
+        if n > MAX_RESONANCES_PER_AXIS:
+            key = "n_resonances" if axis.auto else "resonances_hz"
+            raise DataError(f"axes.{name}.{key}: {n} resonances, at most {MAX_RESONANCES_PER_AXIS} per axis")
 
 
 def check_frd(frd: FRD) -> None:
@@ -42,14 +56,16 @@ def check_frd(frd: FRD) -> None:
             f"loop gain e -> y and the design would overflow"
         )
     with np.errstate(all="ignore"):
-        cond = np.linalg.cond(np.eye(len(frd.outputs)) + frd.response)
-    bad = np.flatnonzero(~(cond < MAX_CONDITION))
+        sv = np.linalg.svd(np.eye(len(frd.outputs)) + frd.response, compute_uv=False)  # (n_f, n)
+        cond = sv[:, 0] / sv[:, -1]
+    bad = np.flatnonzero(~((cond < MAX_CONDITION) & (sv[:, -1] >= MIN_RETURN_DIFFERENCE)))
     if bad.size:
         k = int(bad[0])
         raise DataError(
             f"{frd.source}: 'response' line {k} ({frd.freq_hz[k]} Hz): I + G is singular (condition "
-            f"number {cond[k]:.3g} >= {MAX_CONDITION:g}); the baseline loop must be stable with "
-            f"S0 = (I + G)^-1 finite on every line"
+            f"number {cond[k]:.3g}, limit {MAX_CONDITION:g}; smallest singular value {sv[k, -1]:.3g}, "
+            f"limit {MIN_RETURN_DIFFERENCE:g}); the baseline loop must be stable with S0 = (I + G)^-1 "
+            f"finite on every line"
         )
 
 
@@ -101,6 +117,7 @@ def check_spectra(spectra: Spectra) -> None:
 
 def check_inputs(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> None:
     """All of the above, for every FRD (the loop-gain floor for the nominal one, which the objective uses)."""
+    check_config_size(config)
     for frd in frds:
         check_frd(frd)
     if frds:
