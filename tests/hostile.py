@@ -1126,9 +1126,9 @@ def build_cases(full: bool = True) -> list[Case]:
         fragment="/dev/urandom",
     )
     add(
-        "out /dev/null",
+        "out is a socket",  # never a system device: a regression would replace it (as root)
         "paths",
-        path_case(lambda d, r: _out(r, Path("/dev/null"))),
+        path_case(lambda d, r: _out(r, _socket(d / "out.sock"))),
         fragment="not a regular file",
     )
 
@@ -1259,6 +1259,14 @@ def _dangling(d: Path, run: Run) -> Run:
         None if (d / "result.json").is_file() and not (d / "result.json").is_symlink() else "not replaced"
     )
     return run
+
+
+def _socket(path: Path) -> Path:
+    """A Unix socket file at ``path`` (``mknod``: no privileges, no AF_UNIX path length limit)."""
+    import stat
+
+    os.mknod(path, 0o600 | stat.S_IFSOCK)
+    return path
 
 
 def _fifo(run: Run, path: Path, which: str) -> Run:
