@@ -222,8 +222,11 @@ def same_file_reason(out: Path | str, inputs: Iterable[tuple[str, Path | str]]) 
 def read_text_bounded(path: Path | str, max_bytes: int, what: str = "file") -> str:
     """The UTF-8 text of ``path`` (a leading byte-order mark dropped), refusing more than ``max_bytes``.
 
-    Raises InputLimitError (too large, not UTF-8) or OSError (missing, unreadable)."""
+    Raises InputLimitError (too large, not UTF-8, not a regular file: a FIFO would block) or OSError."""
     path = Path(path)
+    reason = unreadable_reason(path)
+    if reason is not None and os.path.lexists(path):
+        raise InputLimitError(reason)
     with open(path, "rb") as fh:
         raw = fh.read(max_bytes + 1)
     if len(raw) > max_bytes:

@@ -518,3 +518,38 @@ def test_literal_ip_endpoints_that_are_not_addresses_are_bad_input(capsys, tmp_p
     code = main(["measure", "frd", "--stage", "s1", "--connect", endpoint, "--out", str(tmp_path / "f.npz")])
     err = capsys.readouterr().err
     assert code == 2 and "is not a valid IP address" in err and endpoint in err, err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["filters", "export", "--design", "{fifo}", "--rate", "5000"],
+        ["measure", "spectra", "--stage", "s1", "--filter", "{fifo}", "--out", "{tmp}/s.npz"],
+        [
+            "design",
+            "--frd",
+            "{fifo}.npz",
+            "--spectra",
+            "{fifo}.npz",
+            "--config",
+            "{fifo}",
+            "--out",
+            "{tmp}/r.json",
+        ],
+    ],
+)
+def test_a_fifo_as_input_is_refused_without_blocking(capsys, tmp_path, argv):
+    os.mkfifo(tmp_path / "in.json.npz")
+    fifo = tmp_path / "in.json"
+    os.mkfifo(fifo)
+    code = main([a.format(fifo=fifo, tmp=tmp_path) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2 and "not a regular file (a FIFO)" in err, err
+
+
+def test_fmu_build_with_a_deeply_nested_params_file_is_bad_input(capsys, tmp_path):
+    path = tmp_path / "stage.toml"
+    path.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")
+    code = main(["fmu", "build", "--params", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "nested too deeply to parse" in err, err
