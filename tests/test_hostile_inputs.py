@@ -553,3 +553,54 @@ def test_fmu_build_with_a_deeply_nested_params_file_is_bad_input(capsys, tmp_pat
     code = main(["fmu", "build", "--params", str(path)])
     err = capsys.readouterr().err
     assert code == 2 and "nested too deeply to parse" in err, err
+
+
+_PUBLISHER = """
+import sys
+import numpy as np
+from stagehil.dataset import publish_dataset
+from stagehil.examples import example_data
+
+frd = example_data()[0]
+from stagehil.frd import FRD
+i = 0
+print("ready", flush=True)
+while True:
+    i += 1
+    scaled = FRD(frd.freq_hz, np.array(frd.response) * (1 + i * 1e-3), frd.outputs, frd.inputs)
+    publish_dataset(sys.argv[1], "d", scaled, {"i": i})
+"""
+
+
+@pytest.mark.slow
+def test_killed_publisher_never_leaves_a_silently_inconsistent_dataset(tmp_path, example):
+    """SIGKILL a process that keeps overwriting one dataset, 20 times at random moments: the npz is
+    always whole, and its sidecar either describes it or is refused as not matching."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    rng = np.random.default_rng(12)
+    seen = {"consistent": 0, "refused": 0}
+    for _ in range(20):
+        proc = subprocess.Popen([sys.executable, "-c", _PUBLISHER, str(tmp_path)], stdout=subprocess.PIPE)
+        assert proc.stdout.readline().strip() == b"ready"
+        time.sleep(float(rng.uniform(0.05, 0.4)))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        proc.stdout.close()
+        npz = tmp_path / "d.npz"
+        if not npz.exists():
+            continue
+        frd = FRD.load(npz)  # atomic: never a partial file
+        try:
+            side = dataset.load_sidecar(npz)
+        except DataError as exc:
+            assert "does not match its sidecar" in str(exc) or "no sidecar" in str(exc), exc
+            seen["refused"] += 1
+            continue
+        expected = np.array(example[0].response) * (1 + side["i"] * 1e-3)
+        np.testing.assert_array_equal(frd.response, expected)  # the sidecar describes this npz
+        seen["consistent"] += 1
+    assert seen["consistent"] + seen["refused"] == 20, seen
