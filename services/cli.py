@@ -9,8 +9,14 @@ from pathlib import Path
 
 
 def _cmd_fmu_build(args: argparse.Namespace) -> int:
+    from stagehil.safefile import unwritable_reason
     from stagehil.stage.fmu_build import FmuBuildError, build_fmu
 
+    if args.out is not None:  # checked before compiling (build_fmu's rule for where the copy goes)
+        target = args.out / "stage.fmu" if args.out.is_dir() or args.out.suffix != ".fmu" else args.out
+        problem = unwritable_reason(target) if target.parent.is_dir() else None
+        if problem:
+            return _error("fmu build", problem, 2)
     try:
         path = build_fmu(out=args.out, params=args.params)
     except OSError as exc:  # a missing/unreadable --params or an unwritable --out or cache
@@ -25,9 +31,22 @@ def _cmd_fmu_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_example(args: argparse.Namespace) -> int:
+    """``stagehil example``: 0 written, 2 an unusable --out (checked first), 1 a failed write."""
     from stagehil.examples import write_example
+    from stagehil.safefile import unwritable_reason
 
-    for kind, path in write_example(args.out, seed=args.seed).items():
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return _error("example", f"--out {args.out}: {exc.strerror or exc}", 2)
+    for name in ("frd.npz", "spectra.npz", "design.toml"):
+        if (problem := unwritable_reason(args.out / name)) is not None:
+            return _error("example", problem, 2)
+    try:
+        paths = write_example(args.out, seed=args.seed)
+    except OSError as exc:
+        return _error("example", f"--out {args.out}: could not write ({exc})", 1)
+    for kind, path in paths.items():
         print(f"{kind}: {path}")
     return 0
 

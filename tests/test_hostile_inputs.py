@@ -604,3 +604,22 @@ def test_killed_publisher_never_leaves_a_silently_inconsistent_dataset(tmp_path,
         np.testing.assert_array_equal(frd.response, expected)  # the sidecar describes this npz
         seen["consistent"] += 1
     assert seen["consistent"] + seen["refused"] == 20, seen
+
+
+def test_example_with_an_unusable_out_is_bad_input(capsys, tmp_path):
+    (tmp_path / "plain").write_text("a file")
+    code = main(["example", "--out", str(tmp_path / "plain" / "ex")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("stagehil example: error: --out ") and "Not a directory" in err, err
+
+
+def test_fmu_build_checks_its_out_before_compiling(capsys, tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    target = Path("/sys") if os.geteuid() == 0 else locked  # root: sysfs refuses new files to everyone
+    try:
+        code = main(["fmu", "build", "--out", str(target / "stage.fmu")])
+    finally:
+        locked.chmod(0o700)
+    err = capsys.readouterr().err
+    assert code == 2 and "is not writable" in err and "stagehil-" not in err, err
