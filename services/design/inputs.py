@@ -10,7 +10,8 @@ Bounds (documented in the README):
 - ``G`` is the dimensionless loop gain (``e -> y``): every ``|G_ij| <= MAX_LOOP_GAIN`` (beyond,
   products and squares in the LP overflow), and on the objective band every designed axis'
   ``|G_kk| >= MIN_DESIGN_LOOP_GAIN`` (a filter acting through a smaller gain needs ``rho ~ 1/|G|``);
-- at most ``MAX_RESONANCES_PER_AXIS`` resonances per axis;
+- at most ``MAX_RESONANCES_PER_AXIS`` resonances per axis, ``MAX_FRD_VALUES`` FRD values (all FRDs)
+  and ``MAX_SPECTRA_CELLS`` spectra lines x regions (beyond, minutes and gigabytes);
 - spectra: every output's peak ``|E|`` (over lines and regions) in ``[MIN_SPECTRUM, MAX_SPECTRUM]``
   (the design squares and inverts them), no output and no region that is zero everywhere.
 """
@@ -32,6 +33,27 @@ MIN_DESIGN_LOOP_GAIN = 1e-6
 MIN_SPECTRUM = 1e-60
 MAX_SPECTRUM = 1e60
 MAX_RESONANCES_PER_AXIS = 50  # the journal uses 5; each adds 2 LP variables and a grid block per FRD
+MAX_FRD_VALUES = 2_000_000  # sum over the FRDs of n_f * n_y * n_u (6-DOF: 55k lines; 27k lines ~0.4 GB)
+MAX_SPECTRA_CELLS = 200_000  # n_f * n_e of the spectra: the row-l1 LP has a row per cell (~0.5 GB at 6-DOF)
+
+
+def check_sizes(frds: Sequence[FRD], spectra: Spectra) -> None:
+    """Refuse data so large that the design would take minutes and gigabytes: more than
+    ``MAX_FRD_VALUES`` FRD values in total, or more than ``MAX_SPECTRA_CELLS`` lines x regions."""
+    total = sum(f.response.size for f in frds)
+    if total > MAX_FRD_VALUES:
+        sizes = ", ".join(f"{f.source}: {f.n_f} lines x {len(f.outputs)}x{len(f.inputs)}" for f in frds[:3])
+        raise DataError(
+            f"the FRD(s) hold {total} values ({sizes}), more than {MAX_FRD_VALUES}: resample to fewer "
+            f"lines (the certificate densifies the grid where filters need it)"
+        )
+    cells = spectra.n_f * len(spectra.regions)
+    if cells > MAX_SPECTRA_CELLS:
+        raise DataError(
+            f"{spectra.source}: 'spectra' has {spectra.n_f} lines x {len(spectra.regions)} regions = "
+            f"{cells},"
+            f" more than {MAX_SPECTRA_CELLS} (the design has a row per line and region)"
+        )
 
 
 def check_config_size(config: DesignConfig) -> None:
@@ -118,6 +140,7 @@ def check_spectra(spectra: Spectra) -> None:
 def check_inputs(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> None:
     """All of the above, for every FRD (the loop-gain floor for the nominal one, which the objective uses)."""
     check_config_size(config)
+    check_sizes(frds, spectra)
     for frd in frds:
         check_frd(frd)
     if frds:
