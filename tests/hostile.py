@@ -1148,8 +1148,40 @@ def build_cases(full: bool = True) -> list[Case]:
         ACCEPTED,
     )
     add("robust: 8 copies", "robust", _copies(8), ACCEPTED)
+    add(
+        "extreme: FRD of 600000 lines (2.4e6 values)",
+        "extreme",
+        frd_arrays(lambda a: _resample(a, 600_000)),
+        fragment="more than 2000000",
+    )
+    add(
+        "extreme: 1000 lines x 300 regions",
+        "extreme",
+        spectra_arrays(
+            lambda a: a.update(
+                spectra=np.tile(a["spectra"], (1, 1, 25)), regions=np.array([f"r{i}" for i in range(300)])
+            )
+        ),
+        fragment="more than 200000",
+    )
+    add("extreme: 200 FRDs", "extreme", _copies(200), fragment="more than 2000000")
+    add(
+        "extreme: FRD of 20000 lines (accepted)",
+        "extreme",
+        frd_arrays(lambda a: _resample(a, 20_000)),
+        ACCEPTED,
+    )
     add("baseline: the example", "robust", _default, ACCEPTED)
     return c
+
+
+def _resample(a: dict, n: int) -> None:
+    """The FRD arrays on ``n`` log-spaced lines over the same band (interpolated)."""
+    from stagehil.frd import interpolate_response
+
+    f = np.logspace(np.log10(a["freq_hz"][0]), np.log10(a["freq_hz"][-1]), n)
+    a["response"] = interpolate_response(a["freq_hz"], a["response"], f)
+    a["freq_hz"] = f
 
 
 def _line(key: str) -> str:
