@@ -123,6 +123,15 @@ def test_out_equal_to_the_config_is_refused(capsys, files):
     assert code == 2 and "same file as the input --config" in err, err
 
 
+def test_out_over_an_input_dataset_sidecar_is_refused(capsys, files, tmp_path, example):
+    dataset.publish_dataset(tmp_path / "data", "frd", example[0], {"kind": "frd"})
+    npz, side = tmp_path / "data" / "frd.npz", tmp_path / "data" / "frd.json"
+    before = side.read_bytes()
+    code, err = _design(capsys, npz, files[1], files[2], side)
+    assert code == 2 and "same file as the input --frd (its dataset sidecar)" in err, err
+    assert side.read_bytes() == before
+
+
 def test_out_naming_a_directory_is_refused_before_the_design(capsys, files, tmp_path):
     (tmp_path / "dir.json").mkdir()
     code, err = _design(capsys, *files, tmp_path / "dir.json")

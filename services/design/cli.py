@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 from stagehil.datafile import DataError
-from stagehil.dataset import check_sidecar
+from stagehil.dataset import check_sidecar, sidecar_path
 from stagehil.design.ccp import Iterate
 from stagehil.design.config import ConfigError, load_config
 from stagehil.design.engine import design
@@ -40,6 +40,7 @@ def run_design(
 ) -> int:
     """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input)."""
     inputs = [("--frd", p) for p in frd_paths] + [("--spectra", spectra_path), ("--config", config_path)]
+    inputs += [(f"{opt} (its dataset sidecar)", sidecar_path(p)) for opt, p in inputs[:-1]]
     problem = unwritable_reason(out) or same_file_reason(out, inputs)
     if problem:
         print(f"stagehil design: error: {problem}", file=sys.stderr)
