@@ -258,10 +258,14 @@ def decode_json(payload: bytes | None, what: str = "payload") -> dict:
     """Parse a JSON object payload (empty -> ``{}``); raises ValueError naming ``what``."""
     if not payload:
         return {}
+    from stagehil.safefile import MAX_DEPTH, InputLimitError, loads_json_bounded
+
     try:
-        obj = json.loads(bytes(payload).decode())
+        obj = loads_json_bounded(bytes(payload).decode(), what, MAX_DEPTH)  # depth-limited
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{what} is not valid JSON: {exc}") from None
+    except InputLimitError as exc:
+        raise ValueError(str(exc)) from None
     if not isinstance(obj, dict):
         raise ValueError(f"{what} must be a JSON object, got {type(obj).__name__}")
     return obj

@@ -632,3 +632,15 @@ def test_fmu_build_checks_its_out_before_compiling(capsys, tmp_path):
         locked.chmod(0o700)
     err = capsys.readouterr().err
     assert code == 2 and "is not writable" in err and "stagehil-" not in err, err
+
+
+def test_bus_payloads_are_depth_limited():
+    from stagehil import bus
+
+    with pytest.raises(ValueError, match="cmd/filter request: nested more than 32 levels deep"):
+        bus.decode_json(b'{"a": ' + b"[" * 40 + b"]" * 40 + b"}", "cmd/filter request")
+    with pytest.raises(ValueError, match="nested too deeply to parse"):
+        bus.decode_json(b'{"a": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", "cmd/filter request")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        bus.decode_json(b'{"a": NaN}', "request")
+    assert bus.decode_json(b'{"a": [[1]]}') == {"a": [[1]]}
