@@ -24,7 +24,7 @@ from stagehil.safefile import (
 )
 
 DIGEST_KEY = "npz_sha256"
-MAX_NAME_BYTES = 255 - len(".npz")  # portable: NAME_MAX of common filesystems, with the suffix
+MAX_NAME_BYTES = 255 - len(".json")  # portable NAME_MAX (255) with the longer suffix, of the sidecar
 
 
 def sidecar_path(npz: Path | str) -> Path:

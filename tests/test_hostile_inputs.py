@@ -459,7 +459,7 @@ def test_design_refuses_a_dataset_that_disagrees_with_its_sidecar(capsys, files,
 
 @pytest.mark.parametrize(
     ("name", "fragment"),
-    [("a\nb", "control character"), ("x" * 300, "300 bytes long, at most 251"), (".hidden", "leading '.'")],
+    [("a\nb", "control character"), ("x" * 300, "300 bytes long, at most 250"), (".hidden", "leading '.'")],
 )
 def test_bad_dataset_names_are_refused_clearly(name, fragment):
     from stagehil.measure.service import check_name
@@ -644,3 +644,11 @@ def test_bus_payloads_are_depth_limited():
     with pytest.raises(ValueError, match="not valid JSON"):
         bus.decode_json(b'{"a": NaN}', "request")
     assert bus.decode_json(b'{"a": [[1]]}') == {"a": [[1]]}
+
+
+def test_the_longest_dataset_name_is_published(tmp_path, example):
+    name = "d" * dataset.MAX_NAME_BYTES
+    assert dataset.dataset_name_reason(name) is None
+    path = dataset.publish_dataset(tmp_path, name, example[0], {"kind": "frd"})
+    assert dataset.load_sidecar(path)["file"] == f"{name}.npz"
+    assert dataset.dataset_name_reason(name + "d") is not None

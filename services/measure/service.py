@@ -14,7 +14,7 @@ batches, a refused command) is reported in ``status`` with its reason; nothing p
 
 A request is refused at once (``{"ok": false, "error": ...}``) for a ``name`` that is not a plain
 file name (a non-empty string without ``/``, ``\\`` or control characters, not starting with ``.``,
-at most 251 bytes), a name already taken (``<name>.npz`` or ``<name>.json`` exists, or a queued or
+at most 250 bytes), a name already taken (``<name>.npz`` or ``<name>.json`` exists, or a queued or
 running job has it: nothing is overwritten), or a ``design`` that is not a JSON object of format
 ``stagehil.design/1``. Every request gets a reply, also when the service fails unexpectedly (the
 traceback goes to its log). Non-finite numbers are sent and written as JSON ``null``.
@@ -49,7 +49,7 @@ ACTIVE = ("queued", "running")
 
 def check_name(name: object) -> str:
     """A dataset name from a request: a plain file name (``stagehil.dataset.dataset_name_reason``:
-    no path, leading '.', control characters, at most 251 bytes); raises ValueError otherwise."""
+    no path, leading '.', control characters, at most 250 bytes); raises ValueError otherwise."""
     reason = dataset_name_reason(name)
     if reason:
         raise ValueError(reason)
