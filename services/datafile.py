@@ -148,7 +148,9 @@ def _too_large(path: Path, what: str, size: int, cap: int) -> DataError:
     )
 
 
-def read_arrays(path: Path, keys: Sequence[str], max_bytes: int | None = None) -> dict[str, np.ndarray]:
+def read_arrays(
+    path: Path, keys: Sequence[str], max_bytes: int | None = None, numeric: Sequence[str] = ()
+) -> dict[str, np.ndarray]:
     """Read ``keys`` from a ``.npz`` or ``.mat`` file; every failure is a DataError naming file and key.
 
     At most ``max_bytes`` (default ``max_input_bytes()``) are decompressed: the sizes the file
@@ -159,7 +161,7 @@ def read_arrays(path: Path, keys: Sequence[str], max_bytes: int | None = None) -
     cap = max_input_bytes() if max_bytes is None else max_bytes
     if suffix_of(path) == ".npz":
         return _read_npz(path, keys, cap)
-    return _read_mat(path, keys, cap)
+    return _read_mat(path, keys, cap, numeric)
 
 
 def _missing(path: Path, keys: Sequence[str], found: Sequence[str]) -> None:
@@ -309,13 +311,11 @@ def _check_mat_variables(path: Path, keys: Sequence[str], numeric: Sequence[str]
             raise DataError(f"{path}: '{name}' is a cell array of {count} names; at most {_MAT_CELL_MAX}")
 
 
-def _read_mat(
-    path: Path, keys: Sequence[str], cap: int, numeric: Sequence[str] | None = None
-) -> dict[str, np.ndarray]:
+def _read_mat(path: Path, keys: Sequence[str], cap: int, numeric: Sequence[str]) -> dict[str, np.ndarray]:
     # scipy raises MatReadError, OSError, zlib.error, ValueError, TypeError, IndexError, ... on
     # damaged or non-MAT files; MATLAB v7.3 (HDF5) files raise NotImplementedError.
     _mat_uncompressed_size(path, cap)
-    _check_mat_variables(path, keys, keys[:2] if numeric is None else numeric, cap)
+    _check_mat_variables(path, keys, numeric, cap)
     try:
         raw = scipy.io.loadmat(path, squeeze_me=True, variable_names=list(keys))
     except Exception as exc:
@@ -549,7 +549,11 @@ def load_container(path: Path | str, layout: FileLayout) -> tuple[np.ndarray, np
     if suffix_of(path) == ".csv":
         freq, values, rows, cols = read_csv(path, sep=layout.csv_sep)
         return freq, values, rows, cols, src
-    data = read_arrays(path, ("freq_hz", layout.values_key, layout.rows_key, layout.cols_key))
+    data = read_arrays(
+        path,
+        ("freq_hz", layout.values_key, layout.rows_key, layout.cols_key),
+        numeric=("freq_hz", layout.values_key),
+    )
     freq = data["freq_hz"]
     if path.suffix.lower() == ".mat":  # MATLAB drops singleton dimensions: one line is a scalar
         freq = np.atleast_1d(freq)
