@@ -178,12 +178,14 @@ def _check_npz_sizes(path: Path, keys: Sequence[str], cap: int) -> None:
     except Exception as exc:
         raise DataError(f"{path}: not a valid .npz file ({_reason(exc)})") from None
     with zf:
+        names = set(zf.namelist())
         total = 0
         for k in keys:
-            try:
-                info = zf.getinfo(f"{k}.npy")
-            except KeyError:
+            # numpy's lookup: a member named exactly ``k`` first, then ``k.npy``
+            member = k if k in names else f"{k}.npy" if f"{k}.npy" in names else None
+            if member is None:
                 continue  # reported as missing by the caller
+            info = zf.getinfo(member)
             total += info.file_size
             if info.file_size > cap:
                 raise _too_large(path, f"key {k!r}", info.file_size, cap)

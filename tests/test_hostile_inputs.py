@@ -208,6 +208,20 @@ def test_npz_bomb_is_refused_before_inflating(tmp_path, monkeypatch):
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak < 32 << 10  # kB: < 32 MiB more
 
 
+def test_npz_bomb_in_a_member_without_the_npy_suffix_is_refused(tmp_path, monkeypatch):
+    """numpy also reads a member named exactly 'response' (as raw bytes if it is no .npy)."""
+    monkeypatch.setenv("STAGEHIL_MAX_INPUT_BYTES", str(4 << 20))
+    path = tmp_path / "raw.npz"
+    with (
+        zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf,
+        zf.open("response", "w", force_zip64=True) as fh,
+    ):
+        for _ in range(16):
+            fh.write(bytes(1 << 20))
+    with pytest.raises(DataError, match=r"raw\.npz: key 'response' is \d+ bytes uncompressed"):
+        FRD.load(path)
+
+
 def test_npz_header_declaring_more_than_the_member_holds(tmp_path):
     path = tmp_path / "lie.npz"
     _npz_bomb(path, 10**12, 1 << 20)  # the header promises 64 TB
