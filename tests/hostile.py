@@ -284,6 +284,22 @@ def mat_bomb(inflated: int) -> bytes:
     return _BOMBS[key]
 
 
+def _raw_member_bomb(inflated: int) -> bytes:
+    """A zip whose member 'response' (no .npy suffix: numpy reads it as raw bytes) inflates to zeros."""
+    key = ("raw", inflated)
+    if key not in _BOMBS:
+        buf = io.BytesIO()
+        with (
+            zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf,
+            zf.open("response", "w", force_zip64=True) as fh,
+        ):
+            chunk = bytes(1 << 22)
+            for _ in range(inflated >> 22):
+                fh.write(chunk)
+        _BOMBS[key] = buf.getvalue()
+    return _BOMBS[key]
+
+
 def many_members_zip(n: int) -> bytes:
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as zf:
@@ -677,6 +693,12 @@ def build_cases(full: bool = True) -> list[Case]:
         "npz bomb 300 kB -> 300 MB",
         "bomb",
         frd_bytes(lambda r: npz_bomb(300 << 20)),
+        fragment="uncompressed, more than the limit",
+    )
+    add(
+        "npz bomb in a member without .npy",
+        "bomb",
+        frd_bytes(lambda r: _raw_member_bomb(300 << 20)),
         fragment="uncompressed, more than the limit",
     )
     add(
