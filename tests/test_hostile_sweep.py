@@ -1,7 +1,8 @@
 """The hostile-input generator (``tests/hostile.py``) against ``stagehil design``, in-process.
 
-CI runs a deterministic third of the cases (a few seconds); the whole set, with the issue's
-2.4 MB -> 2.4 GB decompression bombs, is the slow test and ``benchmarks/hostile_sweep.py``."""
+The fast test runs a deterministic third of the cases (a few seconds), the slow one all of them
+with 300 MB bombs (~10 s); ``benchmarks/hostile_sweep.py`` runs all with the issue's 2.4 MB -> 2.4 GB
+decompression bombs and prints the tally."""
 
 from __future__ import annotations
 
@@ -10,12 +11,12 @@ import resource
 import hostile
 import pytest
 
-ALL = hostile.build_cases(full=True)
-SAMPLE = [c for i, c in enumerate(hostile.build_cases(full=False)) if i % 3 == 0]
+ALL = hostile.build_cases(full=False)
+SAMPLE = ALL[::3]
 
 
 def test_the_generator_has_the_breadth_of_the_probe():
-    assert len(ALL) >= 200
+    assert len(ALL) >= 200 and len(hostile.build_cases(full=True)) == len(ALL) + 2
     categories = {c.category for c in ALL}
     assert {
         "corrupt",
