@@ -144,3 +144,12 @@ def test_killed_service_restarts_with_its_jobs_failed_and_fresh_ids(tmp_path):
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
+
+
+def test_serve_with_a_damaged_journal_is_bad_input(capsys, tmp_path):
+    from stagehil.cli import main
+
+    (tmp_path / JOURNAL_NAME).write_text("{bad")
+    code = main(["measure", "serve", "--stage", "s1", "--data", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and f"{JOURNAL_NAME}: the job journal cannot be read" in err, err
