@@ -35,6 +35,7 @@ from stagehil.safefile import (  # noqa: F401  (write_json_atomic, unwritable_re
 FORMATS = (".npz", ".mat", ".csv")
 MAX_INPUT_BYTES_ENV = "STAGEHIL_MAX_INPUT_BYTES"
 DEFAULT_MAX_INPUT_BYTES = 256 << 20  # 256 MiB of array data per file (a 6-DOF FRD of 1e5 lines: 58 MB)
+MAX_NAME_LENGTH = 64  # channel and region names are labels
 REAL_KINDS = "iuf"  # numpy dtype kinds accepted for frequencies: no bool, no timedelta, no strings
 NUMERIC_KINDS = "iufc"  # ... and for responses and spectra
 CSV_BYTES_PER_VALUE = 4  # a CSV may be at most max_input_bytes / 4 long: parsing costs more per byte
@@ -93,6 +94,11 @@ def check_names(names: Sequence[str], source: str, key: str, *, axes_only: bool 
             raise DataError(f"{source}: '{key}' has unknown axis name {name!r} at index {i}; known: {AXES}")
         if not name:
             raise DataError(f"{source}: '{key}' has an empty name at index {i}")
+        if any(ord(ch) < 0x20 or ord(ch) == 0x7F for ch in name) or len(name) > MAX_NAME_LENGTH:
+            raise DataError(
+                f"{source}: '{key}' has a name with a control character or longer than "
+                f"{MAX_NAME_LENGTH} characters at index {i}: {name[:40]!r}"
+            )
     return out
 
 

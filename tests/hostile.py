@@ -673,7 +673,12 @@ def build_cases(full: bool = True) -> list[Case]:
         fragment="differ from FRD outputs",
     )
     add("regions duplicate", "names", spectra_arrays(_at("regions", 1, "r1")), fragment="duplicate name 'r1'")
-    add("region name with newline", "names", spectra_arrays(_at("regions", 1, "r\n2")), ANY)
+    add(
+        "region name with newline",
+        "names",
+        spectra_arrays(_at("regions", 1, "r\n2")),
+        fragment="control character",
+    )
 
     # bombs and oversized declarations
     if full:

@@ -666,3 +666,11 @@ def test_the_longest_dataset_name_is_published(tmp_path, example):
     path = dataset.publish_dataset(tmp_path, name, example[0], {"kind": "frd"})
     assert dataset.load_sidecar(path)["file"] == f"{name}.npz"
     assert dataset.dataset_name_reason(name + "d") is not None
+
+
+def test_channel_and_region_names_with_control_characters_are_refused():
+    f = np.linspace(1, 2, 3)
+    with pytest.raises(DataError, match=r"s\.npz: 'regions' has a name with a control character .* index 1"):
+        Spectra(f, np.ones((3, 1, 2)), ("x",), ("r1", "r\n2"), source="s.npz")
+    with pytest.raises(DataError, match=r"'regions' has a name .* longer than 64 characters at index 0"):
+        Spectra(f, np.ones((3, 1, 1)), ("x",), ("r" * 65,), source="s.npz")
