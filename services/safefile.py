@@ -96,6 +96,13 @@ def write_json_atomic(path: Path | str, data: dict) -> str:
     return write_text_atomic(path, json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
+def open_append(path: Path | str):
+    """Open a log file for appending (created 0o644 if missing) without following a symlink planted
+    at ``path`` (``O_NOFOLLOW``: OSError ELOOP instead). Returns a binary file object."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), FILE_MODE)
+    return os.fdopen(fd, "ab")
+
+
 def sha256_of(path: Path | str, chunk: int = 1 << 20) -> str:
     """sha256 (hex) of a file's contents, read in chunks."""
     h = hashlib.sha256()

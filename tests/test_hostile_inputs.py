@@ -674,3 +674,19 @@ def test_channel_and_region_names_with_control_characters_are_refused():
         Spectra(f, np.ones((3, 1, 2)), ("x",), ("r1", "r\n2"), source="s.npz")
     with pytest.raises(DataError, match=r"'regions' has a name .* longer than 64 characters at index 0"):
         Spectra(f, np.ones((3, 1, 1)), ("x",), ("r" * 65,), source="s.npz")
+
+
+def test_logs_are_appended_without_following_a_planted_symlink(tmp_path):
+    from stagehil.safefile import open_append
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    (tmp_path / "stage.log").symlink_to(victim)
+    with pytest.raises(OSError):
+        open_append(tmp_path / "stage.log")
+    assert victim.read_text() == "precious"
+    with open_append(tmp_path / "new.log") as fh:
+        fh.write(b"a\n")
+    with open_append(tmp_path / "new.log") as fh:
+        fh.write(b"b\n")
+    assert (tmp_path / "new.log").read_bytes() == b"a\nb\n"

@@ -25,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from stagehil.safefile import open_append
 from stagehil.stack.topology import Placement, Service, recording_path, services
 
 STOP_GRACE_S = 8.0  # SIGTERM -> SIGKILL; the whole stop stays under 10 s
@@ -134,7 +135,7 @@ class Stack:
 
     def _spawn(self, child: Child) -> None:
         child.log_path.parent.mkdir(parents=True, exist_ok=True)
-        with child.log_path.open("ab") as log:
+        with open_append(child.log_path) as log:  # a symlink planted at the log is not followed
             child.proc = subprocess.Popen(
                 [sys.executable, "-m", "stagehil.cli", *child.service.argv],
                 stdin=subprocess.DEVNULL,
