@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import os
 import stat
 import zipfile
@@ -80,11 +79,3 @@ def metadata(obj: FRD | Spectra) -> dict:
         "grid": {"n_f": int(f.size), "f_min_hz": float(f[0]), "f_max_hz": float(f[-1])},
         "regions": list(obj.regions) if isinstance(obj, Spectra) else None,
     }
-
-
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()

@@ -26,8 +26,9 @@ from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-from stagehil.api.ingest import metadata, read_dataset, sha256_of
+from stagehil.api.ingest import metadata, read_dataset
 from stagehil.api.store import Store, new_id
+from stagehil.safefile import sha256_of
 
 log = logging.getLogger(__name__)
 WORKER_NICENESS = 10
@@ -57,6 +58,16 @@ def _warm() -> int:
     return os.getpid()
 
 
+def _renamed(check, path: str, source: str) -> None:
+    """``check(path)``, its DataError naming ``source`` instead of the stored path."""
+    from stagehil.datafile import DataError
+
+    try:
+        check(path)
+    except DataError as exc:
+        raise DataError(str(exc).replace(path, source)) from None
+
+
 def run_design_job(
     data_dir: str,
     job_id: str,
@@ -71,8 +82,10 @@ def run_design_job(
     tables as a dict. A failed optimization is state ``failed`` with its message, the result (best
     feasible filters) kept."""
     from stagehil.datafile import DataError
+    from stagehil.dataset import check_sidecar
     from stagehil.design.config import ConfigError, config_from_dict
     from stagehil.design.engine import design
+    from stagehil.design.inputs import check_inputs
 
     store = Store(data_dir)
     try:
@@ -92,6 +105,9 @@ def run_design_job(
             cfg = config_from_dict(config, "config")
             frd_objs = [read_dataset(Path(p), "frd", source) for p, source in frds]
             spec = read_dataset(Path(spectra[0]), "spectra", spectra[1])
+            for path, source in [*frds, spectra]:  # a measured dataset's file must match its sidecar
+                _renamed(check_sidecar, path, source)
+            check_inputs(frd_objs, spec, cfg)  # the bounds stagehil design checks before it runs
             result = design(frd_objs, spec, cfg, progress=progress)
         except JobCancelledError:
             store.finish_job(job_id, "cancelled", error="cancelled by request")

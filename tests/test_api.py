@@ -26,6 +26,7 @@ from stagehil.discrete import discretize
 from stagehil.examples import EXAMPLE_CONFIG, example_data, six_dof_data
 from stagehil.filters import FilterBank
 from stagehil.frd import FRD
+from stagehil.spectra import Spectra
 
 pytestmark = pytest.mark.slow
 TOKEN = "test-token-7f3a"
@@ -271,6 +272,24 @@ def test_several_frds_make_a_robust_design_as_in_process(api, files, datasets):
     )
 
 
+def test_a_design_refused_by_the_design_input_bounds_fails_naming_the_file(api, files, datasets, tmp_path):
+    client, _ = api
+    _, _, spectra = files
+    values = np.array(spectra.spectra)
+    values[:, :, 0] = 0.0
+    Spectra(spectra.freq_hz, values, spectra.outputs, spectra.regions).save(tmp_path / "zero-r1.npz")
+    zero = upload(client, tmp_path / "zero-r1.npz").json()["id"]
+    job = client.post(
+        "/designs", json={"frd": [datasets["frd.npz"]["id"]], "spectra": zero, "config": EXAMPLE_TABLES}
+    ).json()
+    job = wait_state(client, f"/designs/{job['id']}", ("done", "failed"))
+    assert job["state"] == "failed" and job["result"] is None
+    assert job["error"] == (
+        f"{zero} (zero-r1.npz): 'spectra' is zero for region 'r1' (index 0) on every output and line: "
+        "no error measured in that region"
+    )
+
+
 def test_an_uncertified_design_is_done_but_its_filters_are_refused_409(api, datasets):
     client, _ = api
     body = {
@@ -284,7 +303,7 @@ def test_an_uncertified_design_is_done_but_its_filters_are_refused_409(api, data
     for fmt in ("json", "sos", "c-header"):
         r = client.get(f"/designs/{job['id']}/filter", params={"format": fmt, "rate_hz": 5000})
         assert r.status_code == 409, r.text
-        assert "certified 'inconclusive', not 'stable'" in r.json()["detail"]
+        assert "certificate is 'inconclusive', not 'stable'" in r.json()["detail"]
 
 
 def test_delete_cancels_a_running_job_within_one_iteration(api, datasets):

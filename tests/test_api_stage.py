@@ -165,7 +165,8 @@ def test_measure_design_deploy_and_scan_again_through_the_api(tmp_path):
         assert wait_state(client, f"/designs/{bad['id']}", ("done", "failed"))["state"] == "done"
         for which in ("optimized", "initial"):
             r = client.post(f"/stages/{STAGE}/filter", json={"design": bad["id"], "which": which})
-            assert r.status_code == 409 and "certified 'inconclusive', not 'stable'" in r.json()["detail"]
+            assert r.status_code == 409, r.text
+            assert f"the {which} filters' certificate is 'inconclusive', not 'stable'" in r.json()["detail"]
         r = client.post(f"/stages/{STAGE}/measurements", json={"kind": "spectra", "design": bad["id"]})
         assert r.status_code == 409
         assert FilterBank.from_json(_stage_entry(client)["stage"]["status"]["filter"]) == bank  # untouched

@@ -13,11 +13,12 @@ from fastapi import APIRouter, Depends, File, Form, HTTPException, Query, Upload
 from fastapi import Path as PathParam
 from fastapi.responses import StreamingResponse
 from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
-from stagehil.api.ingest import metadata, read_dataset, sha256_of
+from stagehil.api.ingest import metadata, read_dataset
 from stagehil.api.schemas import DatasetOut, DatasetPage
 from stagehil.api.store import ID_PATTERNS, STAGE_ID_PATTERN, new_id
 from stagehil.datafile import FORMATS, DataError
 from stagehil.frd import FRD
+from stagehil.safefile import sha256_of
 
 router = APIRouter(
     prefix="/datasets", tags=["datasets"], dependencies=[Depends(require_token)], responses=AUTH_RESPONSES

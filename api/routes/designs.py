@@ -11,11 +11,11 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Query
 from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse, StreamingResponse
+from stagehil import formats
 from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
 from stagehil.api.schemas import DesignIn, DesignJobOut, DesignJobPage, DiscreteFilterBankOut, FilterBankOut
 from stagehil.api.store import FINAL, ID_PATTERNS, new_id
 from stagehil.design.config import ConfigError, config_from_dict
-from stagehil.filters import FilterBank
 
 router = APIRouter(
     prefix="/designs", tags=["designs"], dependencies=[Depends(require_token)], responses=AUTH_RESPONSES
@@ -71,23 +71,17 @@ def job_view(svc: Service, job_id: str, with_result: bool = True) -> DesignJobOu
 
 
 def certified_result(svc: Service, job_id: str, which: str) -> dict:
-    """The job's ``stagehil.design/1`` result if ``which`` bank's certificate is ``stable``, else
-    HTTPException 409 saying why."""
+    """The job's ``stagehil.design/1`` result if bank ``which`` is certified ``stable``
+    (``stagehil.formats.read_design``), else HTTPException 409 saying why."""
     job = load_job(svc, job_id)
     result = job["result"]
     if result is None:
-        raise HTTPException(
-            409,
-            f"design job {job_id} is {job['state']} and has no result"
-            + (f" ({job['error']})" if job["error"] else ""),
-        )
-    cert = (result.get("stability") or {}).get(which) or {}
-    if cert.get("verdict") != "stable":
-        raise HTTPException(
-            409,
-            f"design job {job_id}: the {which} filters are certified {cert.get('verdict')!r}, not 'stable' "
-            f"({cert.get('reason') or 'no reason given'}); refused",
-        )
+        why = f" ({job['error']})" if job["error"] else ""
+        raise HTTPException(409, f"design job {job_id} is {job['state']} and has no result{why}")
+    try:
+        formats.read_design(result, which)
+    except formats.UncertifiedBankError as exc:
+        raise HTTPException(409, f"design job {job_id}: {exc}; refused") from None
     return result
 
 
@@ -259,8 +253,7 @@ def export_filter(
 ):
     from stagehil.discrete import discretize
 
-    result = certified_result(svc, job_id, which)
-    bank = FilterBank.from_json(result["filters"][which])
+    bank = formats.read_design(certified_result(svc, job_id, which), which)
     if format == "json":
         return FilterBankOut.model_validate(bank.to_json())
     if rate_hz is None:
