@@ -430,8 +430,18 @@ def test_sigkill_mid_job_then_restart_keeps_results_and_fails_unfinished_jobs(fi
                 json={"frd": [ids["frd.npz"]], "spectra": ids["spectra.npz"], "config": EXAMPLE_TABLES},
             ).json()
             assert wait_state(client, f"/designs/{again['id']}", ("done", "failed"))["state"] == "done"
+            # a normal stop (SIGTERM) ends a running job at its next iterate, as "service stopped"
+            stopped = client.post("/designs", json=slow_body).json()
+            while client.get(f"/designs/{stopped['id']}").json()["iterations"] < 1:
+                time.sleep(0.02)
         finally:
             client.close()
             stop_api(proc2)
+        proc3, port3 = start_api(data, tmp_path / "api3.log", args=["--workers", "1"])
+        try:
+            j = httpx.get(f"http://127.0.0.1:{port3}/designs/{stopped['id']}", timeout=60).json()
+            assert (j["state"], j["error"]) == ("failed", "service stopped"), j
+        finally:
+            stop_api(proc3)
     finally:
         kill_group(proc)  # the first server's orphaned worker, if still there
