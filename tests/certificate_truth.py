@@ -57,6 +57,14 @@ class TruthCase:
     frd: FRD
     bank: FilterBank
     n_rhp: int  # closed-loop poles in the open right half plane (python-control)
+    modes: tuple[Mode, ...] = ()
+    controllers: tuple[tuple[np.ndarray, np.ndarray], ...] = ()  # (num, den) per axis, s in rad/s
+
+    def open_loop(self, freq_hz: np.ndarray) -> np.ndarray:
+        """The true ``G = P C`` (n_f, n, n) at any frequencies (Hz)."""
+        s = 2j * np.pi * np.asarray(freq_hz, dtype=float)
+        C = np.stack([np.polyval(nu, s) / np.polyval(de, s) for nu, de in self.controllers], axis=1)
+        return plant_frd(list(self.modes), np.asarray(freq_hz, dtype=float)) * C[:, None, :]
 
 
 def _tf_ss(num: np.ndarray, den: np.ndarray) -> control.StateSpace:
@@ -194,7 +202,9 @@ def draw_case(rng: np.random.Generator, n: int, grid: str, kind: str) -> TruthCa
     Cf = np.stack([np.polyval(nu, s) / np.polyval(de, s) for nu, de in ctf], axis=1)
     G = plant_frd(modes, freq) * Cf[:, None, :]
     frd = FRD(freq, G, axes, axes, source=f"truth-{grid}")
-    return TruthCase(n, grid, kind, unresolved, frd, bank, int(np.sum(poles.real > 0)))
+    return TruthCase(
+        n, grid, kind, unresolved, frd, bank, int(np.sum(poles.real > 0)), tuple(modes), tuple(ctf)
+    )
 
 
 def cases(seed: int, count: int) -> Iterator[TruthCase]:
@@ -254,4 +264,6 @@ def issue_case() -> TruthCase:
     s = 2j * np.pi * freq
     C = np.stack([np.polyval(nu, s) / np.polyval(de, s) for nu, de in ctf], axis=1)
     frd = FRD(freq, plant_frd(modes, freq) * C[:, None, :], axes, axes, source="issue-10")
-    return TruthCase(2, "log300", "destabilizing", True, frd, bank, int(np.sum(poles.real > 0)))
+    return TruthCase(
+        2, "log300", "destabilizing", True, frd, bank, int(np.sum(poles.real > 0)), tuple(modes), tuple(ctf)
+    )

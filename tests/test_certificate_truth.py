@@ -46,7 +46,9 @@ def test_harness_frd_is_the_state_space_response():
     blocks = []
     for axis in case.frd.axes:
         res = case.bank.filters[axis]
-        blocks.append(control.tf2ss(control.tf(*map(list, filter_tf(res)))) if res else control.ss([], [], [], [[1.0]]))
+        blocks.append(
+            control.tf2ss(control.tf(*map(list, filter_tf(res)))) if res else control.ss([], [], [], [[1.0]])
+        )
     Fd = control.append(*blocks)
     resp = Fd(2j * np.pi * f)  # (n, n, n_f)
     np.testing.assert_allclose(np.diagonal(resp, axis1=0, axis2=1), F, rtol=1e-9)
@@ -54,7 +56,9 @@ def test_harness_frd_is_the_state_space_response():
 
 
 def test_zero_false_stable(verdicts):
-    false_stable = [(c.grid, c.filters, c.n, c.n_rhp, v.reason) for c, v in verdicts if c.n_rhp and v.verdict == "stable"]
+    false_stable = [
+        (c.grid, c.filters, c.n, c.n_rhp, v.reason) for c, v in verdicts if c.n_rhp and v.verdict == "stable"
+    ]
     assert not false_stable, false_stable
 
 

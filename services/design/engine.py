@@ -7,7 +7,6 @@ filters (robust design).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ from stagehil.design.config import DesignConfig
 from stagehil.design.initial import initial_filters
 from stagehil.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
 from stagehil.design.resonances import inverse_disturbance_spectrum, select_resonances
-from stagehil.design.stability import StabilityCertificate, certify
+from stagehil.design.stability import StabilityCertificate, certify_response, worst_of
 from stagehil.filters import FilterBank, Resonance, resonant_basis
 from stagehil.frd import FRD, interpolate_response
 from stagehil.spectra import Spectra, pair
@@ -168,8 +167,10 @@ def certification_grid(
     extra = [f, log[sparse]]
     for r in resonances:
         bandwidth = 2.0 * r.zeta * r.f_hz
-        i = int(np.clip(np.searchsorted(f, r.f_hz), 1, f.size - 1))
-        if f[i] - f[i - 1] > bandwidth / points_per_bandwidth:
+        # every FRD interval that overlaps the peak window counts (not only the one holding f_r)
+        i0 = int(np.clip(np.searchsorted(f, r.f_hz - widths * bandwidth), 1, f.size - 1))
+        i1 = int(np.clip(np.searchsorted(f, r.f_hz + widths * bandwidth), 1, f.size - 1))
+        if np.max(f[i0 : i1 + 1] - f[i0 - 1 : i1]) > bandwidth / points_per_bandwidth:
             n = int(2 * widths * points_per_bandwidth) + 1
             extra.append(r.f_hz + bandwidth * np.linspace(-widths, widths, n))
     grid = np.unique(np.concatenate(extra))
@@ -199,27 +200,29 @@ def low_frequency_extension(frd: FRD, points: int = 200) -> tuple[np.ndarray, np
 
 
 def certify_bank(frds: Sequence[FRD], bank: FilterBank) -> StabilityCertificate:
-    """Worst-case certificate over every FRD (each on its own grid, densified at the resonances and,
-    where the data allows, extended below the lowest line: ``low_frequency_extension``)."""
-    worst: StabilityCertificate | None = None
-    rank = {"stable": 0, "inconclusive": 1, "unstable": 2}
+    """Worst-case certificate over every FRD: each on its measured lines plus points across the
+    filter peaks, refined adaptively (``stability.certify_response``) and, where the data allow,
+    extended below the lowest line (``low_frequency_extension``)."""
+    certs = []
+    resonances = [r for res in bank.filters.values() for r in res]
     for i, frd in enumerate(frds):
-        grid = certification_grid(frd, [r for res in bank.filters.values() for r in res])
-        G = frd.at(grid)
         low = low_frequency_extension(frd)
+        extend = None
         if low is not None:
-            grid, G = np.concatenate([low[0], grid]), np.concatenate([low[1], G])
-        cert = certify(grid, G, bank.response(grid, frd.axes), frd.axes)
-        if low is not None:
-            cert = dataclasses.replace(
-                cert, reason=f"{cert.reason} [G extrapolated below {frd.freq_hz[0]:.3g} Hz, where T ~ I]"
-            )
+            f0, g0 = frd.freq_hz[0], frd.response[0]
+            extend = (float(low[0][0]), lambda f, f0=f0, g0=g0: g0[None] * ((f0 / f) ** 2)[:, None, None])
+        cert = certify_response(
+            frd.freq_hz,
+            frd.response,
+            lambda f, frd=frd: bank.response(f, frd.axes),
+            frd.axes,
+            grid_hz=certification_grid(frd, resonances),
+            extend_below=extend,
+        )
         if len(frds) > 1:
-            cert = dataclasses.replace(cert, reason=f"FRD {i} ({frd.source}): {cert.reason}")
-        if worst is None or rank[cert.verdict] > rank[worst.verdict]:
-            worst = cert
-    assert worst is not None
-    return worst
+            cert = cert.with_note(f"FRD {i} ({frd.source})")
+        certs.append(cert)
+    return certs[0] if len(certs) == 1 else worst_of(certs)
 
 
 @dataclass(frozen=True)
