@@ -299,3 +299,34 @@ def test_low_frequency_extension_agrees_with_data_that_reaches_dc(example, resul
         assert a.verdict == b.verdict, (scale, a.reason, b.reason)
         verdicts.append(a.verdict)
     assert verdicts == ["stable", "stable", "unstable", "unstable", "unstable"]
+
+
+def test_constraints_hold_between_grid_points(example, config):
+    """With the v_u cones the bank satisfies gain, phase and v_u on a grid 50x finer than the constraint
+    grid around every filter peak (G interpolated as the engine does; v_u to 1e-4, it was exceeded
+    by up to 0.6 % between grid points before the check grid), and result.json reports the
+    worst ratio to each bound (<= 1)."""
+    from stagehil.design.ccp import sensitivity_weights
+
+    frd, spectra = example
+    res = design([frd], spectra, dataclasses.replace(config, v_u=1.5))
+    assert res.ok
+    data = res.to_json()["constraints"]["optimized"]
+    assert set(data) == {"gain", "phase", "v_u"} and all(v["ratio"] <= 1 + 1e-9 for v in data.values())
+    for axis in res.optimized.axes:
+        k = frd.axes.index(axis)
+        fine = np.unique(
+            np.concatenate(
+                [np.linspace(r.f_hz * 0.85, r.f_hz * 1.15, 30001) for r in res.optimized.filters[axis]]
+                + [frd.freq_hz]
+            )
+        )
+        g_lines = frd.response[:, k, k]
+        i = int(np.argmin(np.abs(1 + g_lines)))
+        g = frd.at(fine)[:, k, k]
+        ws, wu = sensitivity_weights(g, config.v_s, 1.5, fine, (frd.freq_hz[i], abs(1 + g_lines[i])))
+        z = 1 + g * res.optimized.response(fine, frd.axes)[:, k]
+        near = fine < frd.freq_hz[i]
+        assert np.min(np.abs(z) / ws) >= 1 - 1e-3  # |w_s|: the engine's peak is on its own finer grid
+        assert np.max(np.abs(z)[near] / wu[near]) <= 1 + 1e-4, axis
+        assert np.max(np.abs(np.angle(z / (1 + g)))) <= np.pi / 2 + 1e-9

@@ -30,14 +30,16 @@ peak magnitude of their basis column and every row is normalized (the raw LP spa
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from stagehil.design.lp import ConeBlock, RowBlock, SubproblemError, WorkingSet, solve_subproblem
 
 _BOX = 1e4  # |rho_scaled| bound: keeps a working-set LP bounded; far outside any useful filter
+_REFINE_ROUNDS = 8  # re-solves of one step after adding violated check-grid points
 _MARGIN = 1e-7  # strict margin on normalized linear rows, so solver tolerance never violates them
 
 
@@ -69,17 +71,46 @@ class LoopConstraints:
     ws: np.ndarray  # |w_s| (n_c,)
     wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without a lower bound
 
+    def with_points(self, idx: np.ndarray, other: LoopConstraints) -> LoopConstraints:
+        """This loop with the points ``idx`` of ``other`` (same axis, finer grid) added, sorted."""
+        freq = np.concatenate([self.freq_hz, other.freq_hz[idx]])
+        order = np.argsort(freq, kind="stable")
+        wu = None if self.wu is None else np.concatenate([self.wu, other.wu[idx]])[order]
+        return replace(
+            self,
+            freq_hz=freq[order],
+            g=np.concatenate([self.g, other.g[idx]])[order],
+            phi=np.concatenate([self.phi, other.phi[idx]])[order],
+            ws=np.concatenate([self.ws, other.ws[idx]])[order],
+            wu=wu,
+        )
 
-def sensitivity_weights(g: np.ndarray, v_s: float, v_u: float | None) -> tuple[np.ndarray, np.ndarray | None]:
-    """``|w_s|`` (journal 22-23) and ``|w_u|`` (conference 28) from ``G_jj`` (n_c,)."""
+
+def sensitivity_weights(
+    g: np.ndarray,
+    v_s: float,
+    v_u: float | None,
+    freq_hz: np.ndarray | None = None,
+    peak: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``|w_s|`` (journal 22-23) and ``|w_u|`` (conference 28) from ``G_jj`` (n_c,).
+
+    Above the SISO sensitivity peak ``|w_s|`` holds the peak's value and ``|w_u|`` is unbounded. The
+    peak is the minimum of ``|1 + G_jj|`` on this grid, or ``peak = (f_hz, |1 + G_jj|)`` given (with
+    ``freq_hz``), so that a finer check grid uses the same weights as the constraint grid.
+    """
     mag = np.abs(1.0 + g)
-    peak = int(np.argmin(mag))  # the SISO sensitivity peak
-    ws = v_s * mag.copy()
-    ws[peak + 1 :] = v_s * mag[peak]
+    if peak is None:
+        i = int(np.argmin(mag))
+        above = np.arange(mag.size) > i
+        peak_mag = mag[i]
+    else:
+        above = np.asarray(freq_hz) > peak[0]
+        peak_mag = peak[1]
+    ws = np.where(above, v_s * peak_mag, v_s * mag)
     wu = None
     if v_u is not None:
-        wu = v_u * mag.copy()
-        wu[peak + 1 :] = np.inf
+        wu = np.where(above, np.inf, v_u * mag)
     return ws, wu
 
 
@@ -93,6 +124,9 @@ class DesignProblem:
     A1: np.ndarray  # (n_o, n_e, n_y)
     phi_obj: tuple[np.ndarray, ...]  # per designed axis (n_o, p_j)
     loops: tuple[LoopConstraints, ...]
+    # the same constraints on a finer grid (parallel to ``loops``): checked after every solve, the
+    # violated points are added to ``loops`` (so the bank holds between the constraint grid's points)
+    checks: tuple[LoopConstraints, ...] = ()
     scale: np.ndarray = field(init=False)  # (p,) variable scaling: rho_scaled = rho * scale
     slices: tuple[slice, ...] = field(init=False)
 
@@ -162,6 +196,55 @@ class DesignProblem:
                     )
         return None
 
+    def margins(self, loop: LoopConstraints, rho: np.ndarray) -> dict[str, np.ndarray]:
+        """Per constraint the ratio to its bound (<= 1 satisfied) along ``loop``'s grid: ``gain``
+        ``|w_s| / |z|``, ``phase`` ``|angle(z / (1 + G))| / 90 deg``, ``v_u`` ``|z| / |w_u|``."""
+        z = self.z(loop, rho)
+        out = {
+            "gain": loop.ws / np.maximum(np.abs(z), 1e-300),
+            "phase": np.abs(np.angle(z / (1.0 + loop.g))) / (0.5 * math.pi),
+        }
+        if loop.wu is not None:
+            out["v_u"] = np.abs(z) / loop.wu
+        return out
+
+    def add_violated_points(self, rho: np.ndarray, tol: float = 1e-9, stencil: int = 1) -> int:
+        """Check ``rho`` on the finer ``checks`` grids; add every violated point (the peak of each
+        violation bump and ``stencil`` neighbours) to ``loops``. Returns the number added."""
+        added = 0
+        loops = list(self.loops)
+        for j, check in enumerate(self.checks):
+            worst = np.max(np.stack(list(self.margins(check, rho).values())), axis=0)
+            bad = worst > 1.0 + tol
+            if not bad.any():
+                continue
+            padded = np.concatenate([[-np.inf], worst, [-np.inf]])
+            peaks = np.flatnonzero(bad & (padded[1:-1] >= padded[:-2]) & (padded[1:-1] >= padded[2:]))
+            around = (peaks[:, None] + np.arange(-stencil, stencil + 1)).ravel()
+            idx = np.unique(np.clip(around, 0, worst.size - 1))
+            idx = idx[~np.isin(check.freq_hz[idx], loops[j].freq_hz)]
+            if idx.size:
+                loops[j] = loops[j].with_points(idx, check)
+                added += idx.size
+        self.loops = tuple(loops)
+        return added
+
+    def worst_ratios(self, rho: np.ndarray) -> dict[str, dict]:
+        """The worst ratio of every constraint to its bound over the check grids (or the constraint
+        grids without checks): ``{name: {"ratio", "axis", "f_hz", "frd"}}``; <= 1 means satisfied."""
+        out: dict[str, dict] = {}
+        for loop in self.checks or self.loops:
+            for name, r in self.margins(loop, rho).items():
+                i = int(np.argmax(r))
+                if name not in out or r[i] > out[name]["ratio"]:
+                    out[name] = {
+                        "ratio": float(r[i]),
+                        "axis": self.axes[loop.axis].name,
+                        "f_hz": float(loop.freq_hz[i]),
+                        "frd": loop.frd,
+                    }
+        return out
+
     # --- the linearized subproblem ------------------------------------------------------------
 
     def linearize(self, rho_k: np.ndarray) -> tuple[np.ndarray, list[RowBlock], list[ConeBlock], float]:
@@ -208,7 +291,9 @@ class DesignProblem:
                 M[:, 0, sl] = np.real(gphi[keep])
                 M[:, 1, sl] = np.imag(gphi[keep])
                 m = np.stack([np.real(z0[keep]), np.imag(z0[keep])], axis=1)
-                cones.append(ConeBlock(f"lower bound {name} FRD {loop.frd}", M, m, loop.wu[keep]))
+                cones.append(
+                    ConeBlock(f"lower bound {name} FRD {loop.frd}", M, m, loop.wu[keep] * (1 - _MARGIN))
+                )
         box = np.zeros((2 * n, n + 1))
         box[:n, :n], box[n:, :n] = np.eye(n), -np.eye(n)
         rows.append(RowBlock("box", box, np.full(2 * n, _BOX), keep_all=True))
@@ -333,6 +418,10 @@ def run_ccp(
                 note = f"restarted from {alpha:.3g} x initial (subproblem {exc.status} at the initial point)"
                 iterations.append(Iterate(0, prev_gamma, 0.0, 0, note))
                 x_new, warm = _solve_step(problem, rho, None)
+            for _ in range(_REFINE_ROUNDS):  # the solution must hold between the grid's points too
+                if not problem.add_violated_points(x_new[:-1] / problem.scale):
+                    break
+                x_new, warm = _solve_step(problem, rho, None)
         except (SubproblemError, ValueError) as exc:
             return _failed(problem, history, iterations, k, exc)
         candidate = x_new[:-1] / problem.scale
@@ -424,6 +513,7 @@ def build_problem(
     w: np.ndarray,
     phi_obj: Sequence[np.ndarray],
     loops: Sequence[LoopConstraints],
+    checks: Sequence[LoopConstraints] = (),
 ) -> DesignProblem:
     """Precompute ``X0 = D^+ (I + G) W`` and ``A1 = D^+ G W`` on the objective grid.
 
@@ -431,4 +521,4 @@ def build_problem(
     """
     A1 = (D_pinv @ G_obj) * w[None, None, :]
     X0 = D_pinv * w[None, None, :] + A1
-    return DesignProblem(objective, tuple(axes), X0, A1, tuple(phi_obj), tuple(loops))
+    return DesignProblem(objective, tuple(axes), X0, A1, tuple(phi_obj), tuple(loops), tuple(checks))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from stagehil import formats
@@ -48,6 +48,8 @@ class DesignResult:
     ccp: CCPResult
     elapsed_s: float
     config: DesignConfig
+    # worst ratio of each constraint to its bound on the check grid, per bank ("initial" | "optimized")
+    constraints: dict[str, dict] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -71,6 +73,7 @@ class DesignResult:
                 for it in self.ccp.iterations
             ],
             "stability": {k: v.to_dict() for k, v in self.stability.items()},
+            "constraints": self.constraints,
             "elapsed_s": self.elapsed_s,
         }
 
@@ -178,6 +181,22 @@ def certification_grid(
     return grid[(grid >= f[0]) & (grid <= f[-1])]
 
 
+def check_grid(
+    grid: np.ndarray, resonances: Sequence[Resonance], widths: float = 10.0, per_interval: int = 8
+) -> np.ndarray:
+    """The finer grid the constraints are checked on after every solve (Hz): every interval of the
+    constraint ``grid`` split in two, and in ``per_interval`` parts within ``+- widths`` half-power
+    bandwidths of a filter peak (where ``F`` changes fastest)."""
+    lo, hi = grid[:-1], grid[1:]
+    near = np.zeros(lo.size, dtype=bool)
+    for r in resonances:
+        bw = 2.0 * r.zeta * r.f_hz
+        near |= (hi >= r.f_hz - widths * bw) & (lo <= r.f_hz + widths * bw)
+    t = np.linspace(0.0, 1.0, per_interval + 1)[1:-1]
+    parts = [grid, 0.5 * (lo + hi), (lo[near, None] + t[None, :] * (hi - lo)[near, None]).ravel()]
+    return np.unique(np.concatenate(parts))
+
+
 LOW_EXTENSION_DECADES = 3.0
 LOW_EXTENSION_T_TOL = 0.05
 
@@ -275,14 +294,21 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
         for name, freqs in resonances.items()
     )
     phi_obj = [resonant_basis(band.freq_hz, a.f_hz, a.zeta) for a in designed]
-    loops = []
+    loops, checks = [], []
     for m, frd in enumerate(frds):
         for i, a in enumerate(designed):
             grid = certification_grid(frd, init.filters[a.name])  # densified across this axis' peaks
             g = interpolate_response(frd.freq_hz, frd.response[:, a.index, a.index], grid, frd.source)
             ws, wu = sensitivity_weights(g, config.v_s, config.v_u)
             loops.append(LoopConstraints(m, i, grid, g, resonant_basis(grid, a.f_hz, a.zeta), ws, wu))
-    problem = build_problem(config.objective, designed, G_obj, D_pinv, w, phi_obj, loops)
+            peak = int(np.argmin(np.abs(1.0 + g)))
+            fine = check_grid(grid, init.filters[a.name])
+            g_f = interpolate_response(frd.freq_hz, frd.response[:, a.index, a.index], fine, frd.source)
+            ws_f, wu_f = sensitivity_weights(
+                g_f, config.v_s, config.v_u, fine, (float(grid[peak]), float(abs(1.0 + g[peak])))
+            )
+            checks.append(LoopConstraints(m, i, fine, g_f, resonant_basis(fine, a.f_hz, a.zeta), ws_f, wu_f))
+    problem = build_problem(config.objective, designed, G_obj, D_pinv, w, phi_obj, loops, checks)
     return PreparedDesign(
         problem, init, designed, spectra.freq_hz, G_all, disturbance(G_all, spectra.spectra), w
     )
@@ -339,6 +365,11 @@ def design(
         "optimized": prep.evaluate(optimized, axes),
     }
     stability = {"initial": certify_bank(frds, prep.initial), "optimized": cert_opt}
+    constraints = {
+        "initial": prep.problem.worst_ratios(prep.rho0),
+        "optimized": prep.problem.worst_ratios(result.rho),
+    }
     return DesignResult(
-        axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config
+        axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config,
+        constraints,
     )
