@@ -16,7 +16,7 @@ import pytest
 from certificate_truth import cases, filter_tf, issue_case
 from stagehil.design.engine import certify_bank
 
-N_CASES = 300
+N_CASES = 300  # ~3-8 s on a loaded 2-core machine: the tests using them are marked slow
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +55,7 @@ def test_harness_frd_is_the_state_space_response():
     assert G.shape == (f.size, case.n, case.n)
 
 
+@pytest.mark.slow
 def test_zero_false_stable(verdicts):
     false_stable = [
         (c.grid, c.filters, c.n, c.n_rhp, v.reason) for c, v in verdicts if c.n_rhp and v.verdict == "stable"
@@ -62,6 +63,7 @@ def test_zero_false_stable(verdicts):
     assert not false_stable, false_stable
 
 
+@pytest.mark.slow
 def test_unstable_verdicts_count_the_poles(verdicts):
     wrong = [
         (c.grid, c.filters, c.n, c.n_rhp, v.winding_number, v.reason)
@@ -71,6 +73,7 @@ def test_unstable_verdicts_count_the_poles(verdicts):
     assert not wrong, wrong
 
 
+@pytest.mark.slow
 def test_sample_is_mixed_and_reasons_are_given(verdicts):
     truth = [c.n_rhp > 0 for c, _ in verdicts]
     assert sum(truth) >= 50 and len(truth) - sum(truth) >= 50
@@ -78,3 +81,28 @@ def test_sample_is_mixed_and_reasons_are_given(verdicts):
     for _, v in verdicts:
         assert v.reason
         json.dumps(v.to_dict(), allow_nan=False)
+
+
+@pytest.mark.slow
+def test_two_identical_loops_count_every_pole(verdicts):
+    """A loop and its copy side by side (block diagonal, 2x the axes): twice the unstable poles, and the
+    certificate's winding counts all of them (it reported half when the phase steps doubled)."""
+    from stagehil.axes import AXES
+    from stagehil.filters import FilterBank
+    from stagehil.frd import FRD
+
+    checked = 0
+    for case, cert in verdicts:
+        if case.n != 2 or cert.verdict != "unstable":
+            continue
+        G = case.frd.response
+        big = np.zeros((G.shape[0], 4, 4), complex)
+        big[:, :2, :2], big[:, 2:, 2:] = G, G
+        axes = AXES[:4]
+        frd = FRD(case.frd.freq_hz, big, axes, axes)
+        res = [case.bank.filters[a] for a in case.frd.axes]
+        bank = FilterBank(tuple(zip(axes, res + res, strict=True)))
+        twice = certify_bank([frd], bank)
+        assert twice.verdict == "unstable" and twice.winding_number == 2 * case.n_rhp, twice.reason
+        checked += 1
+    assert checked >= 3
