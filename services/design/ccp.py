@@ -272,6 +272,7 @@ class DesignProblem:
                     n,
                     sl,
                     margin=True,
+                    axis=name,
                 )
             )
             v = np.conj(z0) / np.abs(z0)
@@ -283,6 +284,7 @@ class DesignProblem:
                     n,
                     sl,
                     margin=True,
+                    axis=name,
                 )
             )
             if loop.wu is not None:
@@ -292,7 +294,9 @@ class DesignProblem:
                 M[:, 1, sl] = np.imag(gphi[keep])
                 m = np.stack([np.real(z0[keep]), np.imag(z0[keep])], axis=1)
                 cones.append(
-                    ConeBlock(f"lower bound {name} FRD {loop.frd}", M, m, loop.wu[keep] * (1 - _MARGIN))
+                    ConeBlock(
+                        f"lower bound {name} FRD {loop.frd}", M, m, loop.wu[keep] * (1 - _MARGIN), axis=name
+                    )
                 )
         box = np.zeros((2 * n, n + 1))
         box[:n, :n], box[n:, :n] = np.eye(n), -np.eye(n)
@@ -328,14 +332,16 @@ class DesignProblem:
         return RowBlock("objective", A / norm[:, None], const / norm)
 
 
-def _rows(name: str, coef: np.ndarray, b: np.ndarray, n: int, sl: slice, margin: bool) -> RowBlock:
+def _rows(
+    name: str, coef: np.ndarray, b: np.ndarray, n: int, sl: slice, margin: bool, axis: str | None = None
+) -> RowBlock:
     """Normalized rows ``coef @ x[sl] <= b`` embedded in the full variable vector (n + 1 with gamma)."""
     A = np.zeros((b.size, n + 1))
     A[:, sl] = coef
     norm = np.linalg.norm(A, axis=1)
     norm = np.where(norm > 0, norm, 1.0)
     b_n = b / norm - (_MARGIN if margin else 0.0)
-    return RowBlock(name, A / norm[:, None], b_n)
+    return RowBlock(name, A / norm[:, None], b_n, axis=axis)
 
 
 @dataclass(frozen=True)
@@ -478,8 +484,8 @@ def _diagnose(problem: DesignProblem, rho: np.ndarray) -> str:
     c, rows, cones, _ = problem.linearize(rho)
     x0 = np.concatenate([rho * problem.scale, [1.0]])
     for axis in problem.axes:
-        mine = [r for r in rows if r.name in ("objective", "box") or r.name.split(" ")[1] == axis.name]
-        mine_c = [cn for cn in cones if cn.name.split(" ")[2] == axis.name]
+        mine = [r for r in rows if r.axis in (None, axis.name)]
+        mine_c = [cn for cn in cones if cn.axis == axis.name]
         try:
             solve_subproblem(c, mine, mine_c, x0)
         except SubproblemError:

@@ -25,6 +25,7 @@ class RowBlock:
     A: np.ndarray  # (m, n_x)
     b: np.ndarray  # (m,)
     keep_all: bool = False  # always in the working set (e.g. variable bounds)
+    axis: str | None = None  # the designed axis these rows constrain (None: shared, e.g. objective)
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,7 @@ class ConeBlock:
     M: np.ndarray  # (m, 2, n_x)
     m: np.ndarray  # (m, 2)
     r: np.ndarray  # (m,)
+    axis: str | None = None  # the designed axis these cones constrain
 
 
 @dataclass(frozen=True)
