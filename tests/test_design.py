@@ -15,6 +15,7 @@ from stagehil.design.engine import design, prepare
 from stagehil.design.metrics import scaling
 from stagehil.design.reference import reference_step
 from stagehil.examples import EXAMPLE_CONFIG, PEAKS_HZ, synthetic_data, two_dof_model
+from stagehil.filters import FilterBank
 from stagehil.frd import FRD
 
 
@@ -330,3 +331,25 @@ def test_constraints_hold_between_grid_points(example, config):
         assert np.min(np.abs(z) / ws) >= 1 - 1e-3  # |w_s|: the engine's peak is on its own finer grid
         assert np.max(np.abs(z)[near] / wu[near]) <= 1 + 1e-4, axis
         assert np.max(np.abs(np.angle(z / (1 + g)))) <= np.pi / 2 + 1e-9
+
+
+def test_infeasible_start_is_projected_and_the_design_ends_no_worse(example, config):
+    """Conference-like settings (v_s = 1/1.01, mean scaling, zeta = 0.1): the initial filters violate
+    the gain bound; they are projected onto the feasible set (recorded in result.json with the
+    violation) and the optimized bank is no worse than the projection (it used to end at 94 % after
+    restarting from 4 % of the initial filters)."""
+    frd, spectra = example
+    cfg = dataclasses.replace(config, v_s=1 / 1.01, scaling="mean", zeta=0.1)
+    res = design([frd], spectra, cfg)
+    assert res.ok and res.ccp.projection is not None
+    data = res.to_json()
+    proj = data["initial_projection"]
+    assert proj["violation"]["gain"]["ratio"] > 1 and proj["max_deviation"] > 0
+    assert "projected onto the feasible set" in res.ccp.iterations[1].note
+    projected = FilterBank.from_json(proj["filters"])
+    for gain_ratio, phase in _true_constraint_margins(frd, projected, cfg.v_s).values():
+        assert gain_ratio >= 1 - GAIN_TOL and phase <= np.pi / 2 + 1e-9
+    m = res.metrics
+    assert set(m) == {"without", "initial", "projected", "optimized"}
+    assert m["optimized"].fro_integral <= m["projected"].fro_integral
+    assert m["optimized"].fro_integral < m["without"].fro_integral

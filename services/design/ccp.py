@@ -365,6 +365,7 @@ class CCPResult:
     status: str  # "converged" | "max_iterations" | "failed"
     message: str
     history: list[np.ndarray]  # every accepted rho, in order (for certification fallback)
+    projection: Projection | None = None  # set when the initial design was infeasible
 
 
 def feasible_start(problem: DesignProblem, rho0: np.ndarray, steps: int = 40) -> tuple[np.ndarray, float]:
@@ -387,6 +388,86 @@ def feasible_start(problem: DesignProblem, rho0: np.ndarray, steps: int = 40) ->
     return lo * rho0, lo
 
 
+@dataclass(frozen=True)
+class Projection:
+    """An infeasible initial design moved onto the feasible set (:func:`project_feasible`).
+
+    ``violation``: the initial's worst ratio to each bound (``DesignProblem.worst_ratios``);
+    ``max_deviation``: ``max_i |rho_i - rho0_i| * scale_i`` of the projection (each parameter in units
+    of its basis column's peak, so ``|F - F0| <= max_deviation`` per resonance); ``lps``: LPs solved.
+    """
+
+    rho: np.ndarray
+    violation: dict[str, dict]
+    max_deviation: float
+    lps: int
+    note: str
+
+
+def project_feasible(
+    problem: DesignProblem, rho0: np.ndarray, *, max_lps: int = 20, rtol: float = 1e-3
+) -> Projection:
+    """The feasible filter nearest to ``rho0`` in the max-deviation sense (scaled parameters).
+
+    Each LP minimizes ``t`` with ``|x - x0| <= t`` (``x = rho * scale``) subject to the constraints
+    linearized at the current point (the gain tangent is inner, phase exact, the ``v_u`` cones): its
+    solution is feasible. Started at ``rho0`` (or, if that LP is infeasible, at the largest feasible
+    ``alpha * rho0``) and re-linearized at each solution until ``t`` improves by less than ``rtol``.
+    Raises ValueError (naming the constraint) if even ``rho = 0`` is infeasible.
+    """
+    rho0 = np.asarray(rho0, dtype=float)
+    violation = problem.worst_ratios(rho0)
+    n = problem.n_rho
+    x0 = rho0 * problem.scale
+    dev = np.zeros((2 * n, n + 1))
+    dev[:n, :n], dev[n:, :n] = np.eye(n), -np.eye(n)
+    dev[:, -1] = -1.0
+    dev_rows = RowBlock(
+        "deviation", dev / np.sqrt(2.0), np.concatenate([x0, -x0]) / np.sqrt(2.0), keep_all=True
+    )
+    c = np.zeros(n + 1)
+    c[-1] = -1.0
+    point, start_note = rho0, ""
+    best: tuple[np.ndarray, float] | None = None
+    lps = 0
+    for _ in range(max_lps):
+        _, rows, cones, _ = problem.linearize(point)
+        rows = [r for r in rows if r.name != "objective"] + [dev_rows]
+        x_cur = np.concatenate([point * problem.scale, [np.max(np.abs(point * problem.scale - x0))]])
+        try:
+            for _ in range(_REFINE_ROUNDS + 1):
+                sol = solve_subproblem(c, rows, cones, x_cur)
+                lps += 1
+                if not problem.add_violated_points(sol.x[:-1] / problem.scale):
+                    break
+                _, rows, cones, _ = problem.linearize(point)
+                rows = [r for r in rows if r.name != "objective"] + [dev_rows]
+        except SubproblemError as exc:
+            if best is not None or point is not rho0:
+                break
+            point, alpha = feasible_start(problem, rho0)
+            start_note = f" (linearized first at {alpha:.3g} x initial: {exc.status} at the initial point)"
+            continue
+        rho = sol.x[:-1] / problem.scale
+        if problem.violation(rho) is not None:
+            rho, _ = _backtrack(problem, point, rho) if problem.violation(point) is None else (point, 0.0)
+        t = float(np.max(np.abs(rho * problem.scale - x0)))
+        if problem.violation(rho) is None and (best is None or t < best[1]):
+            improved = best is None or t < best[1] * (1 - rtol)
+            best = (rho, t)
+            point = rho
+            if not improved:
+                break
+        else:
+            break
+    if best is None:
+        point, alpha = feasible_start(problem, rho0)
+        best = (point, float(np.max(np.abs(point * problem.scale - x0))))
+        start_note = f" (no LP solution: scaled back to {alpha:.3g} x initial)"
+    note = f"projected onto the feasible set: max deviation {best[1]:.3g} in {lps} LP(s){start_note}"
+    return Projection(best[0], violation, best[1], lps, note)
+
+
 def run_ccp(
     problem: DesignProblem,
     rho0: np.ndarray,
@@ -397,63 +478,59 @@ def run_ccp(
 ) -> CCPResult:
     """Algorithm 1: iterate linearize -> solve -> accept until ``gamma_k / gamma_(k-1) < tolerance``.
 
-    ``rho0`` (p,) is the initial design (it need not satisfy the gain constraint: if the first
-    subproblem is infeasible, the start is pulled back to the largest feasible ``alpha * rho0``).
-    Each accepted iterate satisfies the true constraints on the grid; on failure the last
-    accepted iterate (or no filter, ``rho = 0``) is returned with a message naming the axis.
+    ``rho0`` (p,) is the initial design; if it violates the constraints it is first projected onto
+    the feasible set (:func:`project_feasible`, recorded in ``CCPResult.projection``). Each accepted
+    iterate satisfies the true constraints on the grid; on failure the last accepted iterate (or no
+    filter, ``rho = 0``) is returned with a message naming the axis.
     """
     rho = np.asarray(rho0, dtype=float).copy()
     feasible = problem.violation(rho) is None
     iterations = [Iterate(0, problem.gamma(rho), 0.0, 0, "initial" + ("" if feasible else " (infeasible)"))]
     history: list[np.ndarray] = [rho.copy()] if feasible else []
-    prev_gamma = iterations[0].gamma if feasible else None
+    projection = None
+    if not feasible:
+        t0 = time.perf_counter()
+        try:
+            projection = project_feasible(problem, rho)
+        except ValueError as exc:
+            return _failed(problem, history, iterations, 1, exc)  # before the first step
+        rho = projection.rho.copy()
+        history.append(rho.copy())
+        iterations.append(Iterate(0, problem.gamma(rho), time.perf_counter() - t0, 0, projection.note))
+    prev_gamma = problem.gamma(rho)
     status, message = "max_iterations", f"stopped after max_iterations = {max_iterations}"
     warm: WorkingSet | None = None
     for k in range(1, max_iterations + 1):
         t0 = time.perf_counter()
         note = ""
         try:
-            try:
-                x_new, warm = _solve_step(problem, rho, warm)
-            except SubproblemError as exc:
-                if feasible:
-                    raise
-                rho, alpha = feasible_start(problem, rho)
-                feasible, prev_gamma = True, problem.gamma(rho)
-                history.append(rho.copy())
-                note = f"restarted from {alpha:.3g} x initial (subproblem {exc.status} at the initial point)"
-                iterations.append(Iterate(0, prev_gamma, 0.0, 0, note))
-                x_new, warm = _solve_step(problem, rho, None)
+            x_new, warm = _solve_step(problem, rho, warm)
             for _ in range(_REFINE_ROUNDS):  # the solution must hold between the grid's points too
                 if not problem.add_violated_points(x_new[:-1] / problem.scale):
                     break
                 x_new, warm = _solve_step(problem, rho, None)
         except (SubproblemError, ValueError) as exc:
-            return _failed(problem, history, iterations, k, exc)
+            return _failed(problem, history, iterations, k, exc, projection)
         candidate = x_new[:-1] / problem.scale
         violated = problem.violation(candidate)
         if violated is not None:
-            if not feasible:
-                return _failed(
-                    problem, history, iterations, k, ValueError(f"step from the initial point: {violated}")
-                )
             candidate, t = _backtrack(problem, rho, candidate)
             note = f"backtracked to t = {t:.3g} ({violated})"
         gamma = problem.gamma(candidate)
-        if prev_gamma is not None and gamma < prev_gamma * (1 - 1e-9):
+        if gamma < prev_gamma * (1 - 1e-9):
             status, message = "converged", f"no further improvement at iteration {k}"
             break
         step = Iterate(k, gamma, time.perf_counter() - t0, warm.size, note)
         iterations.append(step)
         if progress is not None:
             progress(step)
-        rho, feasible = candidate, True
+        rho = candidate
         history.append(rho.copy())
-        if prev_gamma is not None and prev_gamma > 0 and gamma / prev_gamma < tolerance:
+        if prev_gamma > 0 and gamma / prev_gamma < tolerance:
             status, message = "converged", f"gamma_k / gamma_(k-1) = {gamma / prev_gamma:.6f} < {tolerance}"
             break
         prev_gamma = gamma
-    return CCPResult(history[-1], iterations, status, message, history)
+    return CCPResult(history[-1], iterations, status, message, history, projection)
 
 
 def _solve_step(
@@ -494,7 +571,12 @@ def _diagnose(problem: DesignProblem, rho: np.ndarray) -> str:
 
 
 def _failed(
-    problem: DesignProblem, history: list[np.ndarray], iterations: list[Iterate], k: int, exc: Exception
+    problem: DesignProblem,
+    history: list[np.ndarray],
+    iterations: list[Iterate],
+    k: int,
+    exc: Exception,
+    projection: Projection | None = None,
 ) -> CCPResult:
     """A failed run: the last accepted iterate (or no filter) and a message naming axis and iteration."""
     rho = history[-1] if history else np.zeros(problem.n_rho)
@@ -508,7 +590,7 @@ def _failed(
         message += f"; returning the last feasible iterate ({label})"
     else:
         message += "; returning no filter (rho = 0)"
-    return CCPResult(rho, iterations, "failed", message, history or [rho])
+    return CCPResult(rho, iterations, "failed", message, history or [rho], projection)
 
 
 def build_problem(

@@ -50,6 +50,14 @@ def run_design(
         print(f"stagehil design: error: {exc}", file=sys.stderr)
         return 2
     write_json_atomic(out, result.to_json())
+    proj = result.ccp.projection
+    if proj is not None:
+        worst = ", ".join(
+            f"{name} {v['ratio']:.4g} x its bound (axis {v['axis']}, {v['f_hz']:.4g} Hz)"
+            for name, v in proj.violation.items()
+            if v["ratio"] > 1
+        )
+        print(f"initial filters violate the constraints: {worst}; {proj.note}")
     print("RMS errors over all regions in nm (translations) and nrad (rotations):")
     print(result.table(unit_scale=1e9))
     for name, cert in result.stability.items():

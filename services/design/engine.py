@@ -59,6 +59,33 @@ class DesignResult:
         """Table-I-style comparison (per-axis RMS and normalized Frobenius figure)."""
         return comparison_table(self.metrics, self.axes, unit_scale=unit_scale)
 
+    @property
+    def projected(self) -> FilterBank | None:
+        """The infeasible initial bank projected onto the feasible set (None if it was feasible)."""
+        proj = self.ccp.projection
+        if proj is None:
+            return None
+        bank = self.initial
+        start = 0
+        for axis in bank.axes:
+            size = 2 * bank.n_resonances(axis)
+            bank = bank.with_rho(axis, proj.rho[start : start + size])
+            start += size
+        return bank
+
+    def _projection_json(self) -> dict | None:
+        proj = self.ccp.projection
+        if proj is None:
+            return None
+        assert self.projected is not None
+        return {
+            "violation": proj.violation,
+            "max_deviation": proj.max_deviation,
+            "lps": proj.lps,
+            "note": proj.note,
+            "filters": self.projected.to_json(),
+        }
+
     def to_json(self) -> dict:
         return {
             "format": RESULT_FORMAT,
@@ -74,6 +101,7 @@ class DesignResult:
             ],
             "stability": {k: v.to_dict() for k, v in self.stability.items()},
             "constraints": self.constraints,
+            "initial_projection": self._projection_json(),
             "elapsed_s": self.elapsed_s,
         }
 
@@ -362,14 +390,23 @@ def design(
     metrics = {
         "without": prep.evaluate(None, axes),
         "initial": prep.evaluate(prep.initial, axes),
-        "optimized": prep.evaluate(optimized, axes),
     }
+    if result.projection is not None:
+        metrics["projected"] = prep.evaluate(prep.bank(result.projection.rho), axes)
+    metrics["optimized"] = prep.evaluate(optimized, axes)
     stability = {"initial": certify_bank(frds, prep.initial), "optimized": cert_opt}
     constraints = {
         "initial": prep.problem.worst_ratios(prep.rho0),
         "optimized": prep.problem.worst_ratios(result.rho),
     }
     return DesignResult(
-        axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config,
+        axes,
+        prep.initial,
+        optimized,
+        metrics,
+        stability,
+        result,
+        time.perf_counter() - t0,
+        config,
         constraints,
     )
