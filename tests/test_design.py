@@ -353,3 +353,23 @@ def test_infeasible_start_is_projected_and_the_design_ends_no_worse(example, con
     assert set(m) == {"without", "initial", "projected", "optimized"}
     assert m["optimized"].fro_integral <= m["projected"].fro_integral
     assert m["optimized"].fro_integral < m["without"].fro_integral
+
+
+def test_hf_gain_max_keeps_the_filters_near_one_at_high_frequency(example, config):
+    """design.hf_gain_max: |F_k(jw)| <= 1.05 above 60 Hz on a dense grid (the unconstrained design
+    reaches 1.18), reported in result.json's hf_guard; the design still improves and is certified."""
+    frd, spectra = example
+    f = np.geomspace(60.0, frd.freq_hz[-1], 20000)
+    free = design([frd], spectra, config)
+    assert np.abs(free.optimized.response(f, frd.axes)).max() > 1.1
+    res = design([frd], spectra, dataclasses.replace(config, hf_gain_max=1.05, hf_from_hz=60.0))
+    assert res.ok and res.stability["optimized"].verdict == "stable"
+    assert np.abs(res.optimized.response(f, frd.axes)).max() <= 1.05 * (1 + 1e-6)
+    guard = res.to_json()["hf_guard"]
+    assert guard["hf_gain_max"] == 1.05 and guard["hf_from_hz"] == 60.0
+    assert guard["max_gain"]["optimized"] <= 1.05
+    assert res.metrics["optimized"].fro_integral < res.metrics["initial"].fro_integral
+    with pytest.raises(ConfigError, match="go together"):
+        dataclasses.replace(config, hf_gain_max=1.05)
+    with pytest.raises(ConfigError, match=r"design.hf_gain_max must be >= 1"):
+        dataclasses.replace(config, hf_gain_max=0.9, hf_from_hz=60.0)

@@ -86,6 +86,16 @@ class LoopConstraints:
         )
 
 
+@dataclass(frozen=True)
+class HighFrequencyBound:
+    """``|F_j(jw)| <= value`` for one designed axis on ``freq_hz`` (the grid above ``hf_from_hz``)."""
+
+    axis: int  # position in ``DesignProblem.axes``
+    freq_hz: np.ndarray  # (n_h,)
+    phi: np.ndarray  # basis (n_h, p_j)
+    value: float
+
+
 def sensitivity_weights(
     g: np.ndarray,
     v_s: float,
@@ -127,6 +137,7 @@ class DesignProblem:
     # the same constraints on a finer grid (parallel to ``loops``): checked after every solve, the
     # violated points are added to ``loops`` (so the bank holds between the constraint grid's points)
     checks: tuple[LoopConstraints, ...] = ()
+    hf: tuple[HighFrequencyBound, ...] = ()  # design option hf_gain_max
     scale: np.ndarray = field(init=False)  # (p,) variable scaling: rho_scaled = rho * scale
     slices: tuple[slice, ...] = field(init=False)
 
@@ -194,7 +205,19 @@ class DesignProblem:
                         f"axis {name}: {what} violated at {loop.freq_hz[i]:.4g} Hz (FRD {loop.frd}, "
                         f"|1 + G F| = {abs(z[i]):.4g}{limit})"
                     )
+        for hf in self.hf:
+            mag = np.abs(self.F(hf, rho))
+            i = int(np.argmax(mag))
+            if mag[i] > hf.value:
+                return (
+                    f"axis {self.axes[hf.axis].name}: hf_gain_max |F| <= {hf.value:g} violated at "
+                    f"{hf.freq_hz[i]:.4g} Hz (|F| = {mag[i]:.4g})"
+                )
         return None
+
+    def F(self, hf: HighFrequencyBound, rho: np.ndarray) -> np.ndarray:
+        """``F_j(rho)`` on the grid of ``hf``, (n_h,)."""
+        return 1.0 + _cmv(hf.phi, rho[self.slices[hf.axis]])
 
     def margins(self, loop: LoopConstraints, rho: np.ndarray) -> dict[str, np.ndarray]:
         """Per constraint the ratio to its bound (<= 1 satisfied) along ``loop``'s grid: ``gain``
@@ -233,6 +256,16 @@ class DesignProblem:
         """The worst ratio of every constraint to its bound over the check grids (or the constraint
         grids without checks): ``{name: {"ratio", "axis", "f_hz", "frd"}}``; <= 1 means satisfied."""
         out: dict[str, dict] = {}
+        for hf in self.hf:
+            r = np.abs(self.F(hf, rho)) / hf.value
+            i = int(np.argmax(r))
+            if "hf_gain" not in out or r[i] > out["hf_gain"]["ratio"]:
+                out["hf_gain"] = {
+                    "ratio": float(r[i]),
+                    "axis": self.axes[hf.axis].name,
+                    "f_hz": float(hf.freq_hz[i]),
+                    "frd": None,
+                }
         for loop in self.checks or self.loops:
             for name, r in self.margins(loop, rho).items():
                 i = int(np.argmax(r))
@@ -298,6 +331,16 @@ class DesignProblem:
                         f"lower bound {name} FRD {loop.frd}", M, m, loop.wu[keep] * (1 - _MARGIN), axis=name
                     )
                 )
+        for hf in self.hf:
+            sl = self.slices[hf.axis]
+            name = self.axes[hf.axis].name
+            dphi = hf.phi * inv[sl][None, :]
+            M = np.zeros((hf.freq_hz.size, 2, n + 1))
+            M[:, 0, sl] = np.real(dphi)
+            M[:, 1, sl] = np.imag(dphi)
+            m = np.tile([1.0, 0.0], (hf.freq_hz.size, 1))
+            r = np.full(hf.freq_hz.size, hf.value * (1 - _MARGIN))
+            cones.append(ConeBlock(f"hf gain {name}", M, m, r, axis=name))
         box = np.zeros((2 * n, n + 1))
         box[:n, :n], box[n:, :n] = np.eye(n), -np.eye(n)
         rows.append(RowBlock("box", box, np.full(2 * n, _BOX), keep_all=True))
@@ -602,6 +645,7 @@ def build_problem(
     phi_obj: Sequence[np.ndarray],
     loops: Sequence[LoopConstraints],
     checks: Sequence[LoopConstraints] = (),
+    hf: Sequence[HighFrequencyBound] = (),
 ) -> DesignProblem:
     """Precompute ``X0 = D^+ (I + G) W`` and ``A1 = D^+ G W`` on the objective grid.
 
@@ -609,4 +653,6 @@ def build_problem(
     """
     A1 = (D_pinv @ G_obj) * w[None, None, :]
     X0 = D_pinv * w[None, None, :] + A1
-    return DesignProblem(objective, tuple(axes), X0, A1, tuple(phi_obj), tuple(loops), tuple(checks))
+    return DesignProblem(
+        objective, tuple(axes), X0, A1, tuple(phi_obj), tuple(loops), tuple(checks), tuple(hf)
+    )

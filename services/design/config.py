@@ -11,6 +11,9 @@ K = 2.0                        # initial design: |S| reduced K times at each res
 v_s = 0.9090909090909091       # gain constraint |1 + G_kk F_k| >= v_s |1 + G_kk| (clipped at the peak)
 # v_u = 3.0                    # optional bound |1 + G_kk F_k| <= v_u |1 + G_kk| below the peak
 scaling = "rms"                # W: "rms" (journal) or "mean" (conference eq. 25)
+# hf_gain_max = 1.05           # optional: |F_k(jw)| <= hf_gain_max above hf_from_hz
+# hf_from_hz = 60.0
+# solver = "working-set"       # or "cvxpy:<NAME>" (any installed cvxpy solver, e.g. "cvxpy:MOSEK")
 [axes.x]
 resonances_hz = [3.3, 8.9, 12.6]     # or "auto" with n_resonances = 3 (and min_separation_hz)
 ```
@@ -155,6 +158,11 @@ class DesignConfig:
     v_s: float = 1.0 / 1.1
     v_u: float | None = None
     scaling: str = "rms"
+    hf_gain_max: float | None = (
+        None  # |F_k(jw)| <= hf_gain_max above hf_from_hz (keeps F ~ 1 where data are thin)
+    )
+    hf_from_hz: float | None = None
+    solver: str = "working-set"  # or "cvxpy:<NAME>": each step through the cvxpy formulation
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -168,6 +176,19 @@ class DesignConfig:
         if self.v_u is not None:
             put(self, "v_u", _number(self.v_u, "design.v_u", gt=0.0))
         put(self, "scaling", _choice(self.scaling, "design.scaling", SCALINGS))
+        if not isinstance(self.solver, str) or not (
+            self.solver == "working-set"
+            or (self.solver.startswith("cvxpy:") and self.solver[len("cvxpy:") :].strip())
+        ):
+            raise ConfigError(
+                f'design.solver must be "working-set" or "cvxpy:<NAME>" (a cvxpy solver, e.g. '
+                f'"cvxpy:CLARABEL"), got {_show(self.solver)}'
+            )
+        if (self.hf_gain_max is None) != (self.hf_from_hz is None):
+            raise ConfigError("design.hf_gain_max and design.hf_from_hz go together: set both or neither")
+        if self.hf_gain_max is not None:
+            put(self, "hf_gain_max", _number(self.hf_gain_max, "design.hf_gain_max", ge=1.0))
+            put(self, "hf_from_hz", _number(self.hf_from_hz, "design.hf_from_hz", gt=0.0))
         if not isinstance(self.axes, Mapping):
             raise ConfigError(f"axes must map axis names to AxisConfig, got {_show(self.axes)}")
         if not self.axes:
@@ -197,7 +218,20 @@ def _band(band: Any) -> tuple[float, float]:
 
 
 _AXIS_KEYS = ("resonances_hz", "n_resonances", "min_separation_hz", "zeta")
-_DESIGN_KEYS = ("objective", "band_hz", "tolerance", "max_iterations", "zeta", "K", "v_s", "v_u", "scaling")
+_DESIGN_KEYS = (
+    "objective",
+    "band_hz",
+    "tolerance",
+    "max_iterations",
+    "zeta",
+    "K",
+    "v_s",
+    "v_u",
+    "scaling",
+    "hf_gain_max",
+    "hf_from_hz",
+    "solver",
+)
 
 
 def _axis_from_toml(name: str, table: Any) -> AxisConfig:

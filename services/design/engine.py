@@ -18,6 +18,7 @@ from stagehil.design.ccp import (
     CCPResult,
     DesignedAxis,
     DesignProblem,
+    HighFrequencyBound,
     Iterate,
     LoopConstraints,
     build_problem,
@@ -86,6 +87,23 @@ class DesignResult:
             "filters": self.projected.to_json(),
         }
 
+    def _hf_guard_json(self) -> dict | None:
+        """The ``hf_gain_max`` option: its settings, the largest ``|F_k|`` above ``hf_from_hz`` of each
+        bank (on the constraint grid) and the FRD intervals above it the certificate found unresolved."""
+        if self.config.hf_gain_max is None:
+            return None
+        v = self.config.hf_gain_max
+        return {
+            "hf_gain_max": v,
+            "hf_from_hz": self.config.hf_from_hz,
+            "max_gain": {k: c["hf_gain"]["ratio"] * v for k, c in self.constraints.items() if "hf_gain" in c},
+            "unresolved_hz": [
+                list(iv)
+                for iv in self.stability["optimized"].unresolved_hz
+                if iv[1] >= self.config.hf_from_hz
+            ],
+        }
+
     def to_json(self) -> dict:
         return {
             "format": RESULT_FORMAT,
@@ -102,6 +120,7 @@ class DesignResult:
             "stability": {k: v.to_dict() for k, v in self.stability.items()},
             "constraints": self.constraints,
             "initial_projection": self._projection_json(),
+            "hf_guard": self._hf_guard_json(),
             "elapsed_s": self.elapsed_s,
         }
 
@@ -336,7 +355,20 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
                 g_f, config.v_s, config.v_u, fine, (float(grid[peak]), float(abs(1.0 + g[peak])))
             )
             checks.append(LoopConstraints(m, i, fine, g_f, resonant_basis(fine, a.f_hz, a.zeta), ws_f, wu_f))
-    problem = build_problem(config.objective, designed, G_obj, D_pinv, w, phi_obj, loops, checks)
+    hf = []
+    if config.hf_gain_max is not None:
+        for i, a in enumerate(designed):
+            grid = loops[i].freq_hz  # the nominal FRD's constraint grid of this axis
+            above = grid[grid >= config.hf_from_hz]
+            if above.size:
+                above = np.union1d([config.hf_from_hz], above)
+            if above.size == 0:
+                raise DataError(
+                    f"design.hf_from_hz = {config.hf_from_hz} Hz is above the FRD band (top "
+                    f"{nominal.freq_hz[-1]} Hz): no frequency to bound |F| on"
+                )
+            hf.append(HighFrequencyBound(i, above, resonant_basis(above, a.f_hz, a.zeta), config.hf_gain_max))
+    problem = build_problem(config.objective, designed, G_obj, D_pinv, w, phi_obj, loops, checks, hf)
     return PreparedDesign(
         problem, init, designed, spectra.freq_hz, G_all, disturbance(G_all, spectra.spectra), w
     )
