@@ -373,3 +373,23 @@ def test_hf_gain_max_keeps_the_filters_near_one_at_high_frequency(example, confi
         dataclasses.replace(config, hf_gain_max=1.05)
     with pytest.raises(ConfigError, match=r"design.hf_gain_max must be >= 1"):
         dataclasses.replace(config, hf_gain_max=0.9, hf_from_hz=60.0)
+
+
+def test_cvxpy_solver_option_reaches_the_working_set_optimum(example, config):
+    """solver = "cvxpy:CLARABEL" runs every step through the cvxpy formulation; same optimum as the
+    default working set. An uninstalled solver is a ConfigError naming the installed ones."""
+    import cvxpy
+
+    frd, spectra = example
+    res = design([frd], spectra, dataclasses.replace(config, solver="cvxpy:CLARABEL"))
+    ref = design([frd], spectra, config)
+    assert res.ok and res.metrics["optimized"].fro_integral == pytest.approx(
+        ref.metrics["optimized"].fro_integral, rel=1e-3
+    )
+    missing = next(
+        s for s in ("MOSEK", "GUROBI", "XPRESS", "COPT", "NOT_A_SOLVER") if s not in cvxpy.installed_solvers()
+    )
+    with pytest.raises(ConfigError, match=f"cvxpy solver '{missing}' is not installed"):
+        design([frd], spectra, dataclasses.replace(config, solver=f"cvxpy:{missing}"))
+    with pytest.raises(ConfigError, match="design.solver must be"):
+        dataclasses.replace(config, solver="mosek")

@@ -518,8 +518,12 @@ def run_ccp(
     tolerance: float = 1.001,
     max_iterations: int = 100,
     progress: Callable[[Iterate], None] | None = None,
+    step: StepSolver | None = None,
 ) -> CCPResult:
     """Algorithm 1: iterate linearize -> solve -> accept until ``gamma_k / gamma_(k-1) < tolerance``.
+
+    ``step(problem, rho, warm) -> (x, warm)`` solves one subproblem (default: the working-set LP,
+    :func:`_solve_step`; :func:`cvxpy_step` for ``solver = "cvxpy:<NAME>"``).
 
     ``rho0`` (p,) is the initial design; if it violates the constraints it is first projected onto
     the feasible set (:func:`project_feasible`, recorded in ``CCPResult.projection``). Each accepted
@@ -543,15 +547,16 @@ def run_ccp(
     prev_gamma = problem.gamma(rho)
     status, message = "max_iterations", f"stopped after max_iterations = {max_iterations}"
     warm: WorkingSet | None = None
+    solve = step or _solve_step
     for k in range(1, max_iterations + 1):
         t0 = time.perf_counter()
         note = ""
         try:
-            x_new, warm = _solve_step(problem, rho, warm)
+            x_new, warm = solve(problem, rho, warm)
             for _ in range(_REFINE_ROUNDS):  # the solution must hold between the grid's points too
                 if not problem.add_violated_points(x_new[:-1] / problem.scale):
                     break
-                x_new, warm = _solve_step(problem, rho, None)
+                x_new, warm = solve(problem, rho, None)
         except (SubproblemError, ValueError) as exc:
             return _failed(problem, history, iterations, k, exc, projection)
         candidate = x_new[:-1] / problem.scale
@@ -574,6 +579,27 @@ def run_ccp(
             break
         prev_gamma = gamma
     return CCPResult(history[-1], iterations, status, message, history, projection)
+
+
+StepSolver = Callable[["DesignProblem", np.ndarray, "WorkingSet | None"], tuple[np.ndarray, "WorkingSet"]]
+
+
+def cvxpy_step(solver: str) -> StepSolver:
+    """A step solver running the cvxpy formulation of every row (``stagehil.design.reference``) with
+    the cvxpy solver ``solver`` (a name in ``cvxpy.installed_solvers()``)."""
+
+    def step(
+        problem: DesignProblem, rho: np.ndarray, warm: WorkingSet | None
+    ) -> tuple[np.ndarray, WorkingSet]:
+        from stagehil.design.reference import reference_step
+
+        try:
+            gamma, rho_new = reference_step(problem, rho, solver)
+        except Exception as exc:  # cvxpy raises SolverError, RuntimeError for a bad status
+            raise SubproblemError(type(exc).__name__, f"cvxpy with {solver}: {exc}") from exc
+        return np.concatenate([rho_new * problem.scale, [gamma]]), WorkingSet((), ())
+
+    return step
 
 
 def _solve_step(

@@ -21,11 +21,13 @@ from stagehil.design.ccp import (
     HighFrequencyBound,
     Iterate,
     LoopConstraints,
+    StepSolver,
     build_problem,
+    cvxpy_step,
     run_ccp,
     sensitivity_weights,
 )
-from stagehil.design.config import DesignConfig
+from stagehil.design.config import ConfigError, DesignConfig
 from stagehil.design.initial import initial_filters
 from stagehil.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
 from stagehil.design.resonances import inverse_disturbance_spectrum, select_resonances
@@ -396,6 +398,22 @@ def _certified_fallback(
     return bank, certify_bank(frds, bank)
 
 
+def step_solver(solver: str) -> StepSolver | None:
+    """The CCP step of ``design.solver``: None (the working-set LP) or the cvxpy formulation with an
+    installed cvxpy solver; ConfigError naming the installed ones otherwise."""
+    if solver == "working-set":
+        return None
+    name = solver.split(":", 1)[1].strip().upper()
+    import cvxpy
+
+    installed = cvxpy.installed_solvers()
+    if name not in installed:
+        raise ConfigError(
+            f"design.solver = {solver!r}: cvxpy solver {name!r} is not installed; installed: {installed}"
+        )
+    return cvxpy_step(name)
+
+
 def design(
     frds: Sequence[FRD],
     spectra: Spectra,
@@ -406,6 +424,7 @@ def design(
     reported in ``result.ccp.status == "failed"`` with the best feasible filters found.
     """
     t0 = time.perf_counter()
+    step = step_solver(config.solver)
     prep = prepare(frds, spectra, config)
     axes = frds[0].axes
     result = run_ccp(
@@ -414,6 +433,7 @@ def design(
         tolerance=config.tolerance,
         max_iterations=config.max_iterations,
         progress=progress,
+        step=step,
     )
     optimized = prep.bank(result.rho)
     cert_opt = certify_bank(frds, optimized)

@@ -30,12 +30,15 @@ def _X_columns(problem: DesignProblem, rho: cp.Variable) -> list:
     return cols
 
 
-def reference_step(problem: DesignProblem, rho_k: np.ndarray) -> tuple[float, np.ndarray]:
+def reference_step(
+    problem: DesignProblem, rho_k: np.ndarray, solver: str = "CLARABEL"
+) -> tuple[float, np.ndarray]:
     """Solve the subproblem linearized at ``rho_k`` over every row; returns ``(gamma, rho)``.
 
     Objective rows from the papers: ``frobenius`` (journal 21a) ``gamma <= 2 Re<X_k, X> - ||X_k||^2``
     per frequency; ``row-l1`` (conference 23) ``gamma <= sum_j Re(conj(x_k)/|x_k| x)`` per frequency
-    and region. Constraints: gain tangent (21b / 24), exact phase, and the ``|w_u|`` cones.
+    and region. Constraints: gain tangent (21b / 24), exact phase, the ``|w_u|`` cones and the
+    ``hf_gain_max`` cones ``|F_j| <= value``. ``solver``: any name in ``cvxpy.installed_solvers()``.
     """
     rho = cp.Variable(problem.n_rho)
     gamma = cp.Variable()
@@ -59,8 +62,10 @@ def reference_step(problem: DesignProblem, rho_k: np.ndarray) -> tuple[float, np
         if loop.wu is not None:
             keep = np.isfinite(loop.wu)
             constraints.append(cp.abs(z[keep]) <= loop.wu[keep])
+    for hf in problem.hf:
+        constraints.append(cp.abs(1 + hf.phi @ rho[problem.slices[hf.axis]]) <= hf.value)
     prob = cp.Problem(cp.Maximize(gamma), constraints)
-    prob.solve(solver=cp.CLARABEL)
+    prob.solve(solver=solver)
     if prob.status not in ("optimal", "optimal_inaccurate"):
         raise RuntimeError(f"reference step: cvxpy status {prob.status}")
     return float(prob.value), np.asarray(rho.value)
