@@ -72,16 +72,15 @@ class LoopConstraints:
     wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without a lower bound
 
     def with_points(self, idx: np.ndarray, other: LoopConstraints) -> LoopConstraints:
-        """This loop with the points ``idx`` of ``other`` (same axis, finer grid) added, sorted."""
-        freq = np.concatenate([self.freq_hz, other.freq_hz[idx]])
-        order = np.argsort(freq, kind="stable")
-        wu = None if self.wu is None else np.concatenate([self.wu, other.wu[idx]])[order]
+        """This loop with the points ``idx`` of ``other`` (same axis, finer grid) appended (not sorted:
+        the existing rows keep their indices, so a working set stays valid)."""
+        wu = None if self.wu is None else np.concatenate([self.wu, other.wu[idx]])
         return replace(
             self,
-            freq_hz=freq[order],
-            g=np.concatenate([self.g, other.g[idx]])[order],
-            phi=np.concatenate([self.phi, other.phi[idx]])[order],
-            ws=np.concatenate([self.ws, other.ws[idx]])[order],
+            freq_hz=np.concatenate([self.freq_hz, other.freq_hz[idx]]),
+            g=np.concatenate([self.g, other.g[idx]]),
+            phi=np.concatenate([self.phi, other.phi[idx]]),
+            ws=np.concatenate([self.ws, other.ws[idx]]),
             wu=wu,
         )
 
@@ -556,7 +555,7 @@ def run_ccp(
             for _ in range(_REFINE_ROUNDS):  # the solution must hold between the grid's points too
                 if not problem.add_violated_points(x_new[:-1] / problem.scale):
                     break
-                x_new, warm = solve(problem, rho, None)
+                x_new, warm = solve(problem, rho, warm)  # appended rows: the working set stays valid
         except (SubproblemError, ValueError) as exc:
             return _failed(problem, history, iterations, k, exc, projection)
         candidate = x_new[:-1] / problem.scale

@@ -137,14 +137,14 @@ def solve_subproblem(
         mask[
             np.arange(blk.b.size) if blk.keep_all else _pick(blk.b - blk.A @ x_current, k_smallest, window)
         ] = True
-        if warm is not None:
+        if warm is not None and j < len(warm.rows):
             mask[warm.rows[j]] = True
         lin_mask.append(mask)
     cone_mask = []
     for j, blk in enumerate(cones):
         mask = np.zeros(blk.r.size, dtype=bool)
         mask[_pick(_cone_slack(blk, x_current), k_smallest, window)] = True
-        if warm is not None:
+        if warm is not None and j < len(warm.cones):
             mask[warm.cones[j]] = True
         cone_mask.append(mask)
 

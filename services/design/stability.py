@@ -463,8 +463,10 @@ def certify_response(
     f = f[np.concatenate([[True], np.diff(f) > 1e-12 * f[1:]])]
     is_line = np.zeros(f.size, dtype=bool)
     is_line[np.searchsorted(f, lines_hz)] = True
-    Gf = G_of(f)
+    Gf = np.empty((f.size, n, n), dtype=np.complex128)
     Gf[is_line] = G  # measured values exactly
+    if (~is_line).any():
+        Gf[~is_line] = G_of(f[~is_line])
     Fd = F_of(f)
 
     def G_alt(q: np.ndarray) -> np.ndarray:
@@ -479,13 +481,14 @@ def certify_response(
             out[inband] = G[j - 1] + t * (G[j] - G[j - 1])
         return out
 
-    Ga = G_alt(f)
-    Ga[is_line] = G
+    Ga = Gf.copy()
+    if (~is_line).any():
+        Ga[~is_line] = G_alt(f[~is_line])
     unresolved = unresolved_intervals(lines_hz, G, names, data_phase_step=data_phase_step)
     bad_lines = np.array(sorted(unresolved), dtype=int)
     added = 0
+    d = _factor(Gf, Fd)[2]
     for _ in range(max_refine_rounds):
-        _, _, d = _factor(Gf, Fd)
         inside = _inside_unresolved(f, lines_hz, bad_lines)
         with np.errstate(divide="ignore", invalid="ignore"):
             jump = (_phase_steps(d) >= max_phase_step) | (
@@ -500,9 +503,11 @@ def certify_response(
         lo, hi = f[split], f[split + 1]
         mids = np.where(lo > 0, np.sqrt(lo * np.maximum(hi, lo)), 0.5 * (lo + hi))
         order = np.argsort(np.concatenate([f, mids]), kind="stable")
+        G_m, F_m = G_of(mids), F_of(mids)
         f = np.concatenate([f, mids])[order]
-        Gf = np.concatenate([Gf, G_of(mids)])[order]
-        Fd = np.concatenate([Fd, F_of(mids)])[order]
+        d = np.concatenate([d, _factor(G_m, F_m)[2]])[order]  # det only at the new points
+        Gf = np.concatenate([Gf, G_m])[order]
+        Fd = np.concatenate([Fd, F_m])[order]
         Ga = np.concatenate([Ga, G_alt(mids)])[order]
         is_line = np.concatenate([is_line, np.zeros(mids.size, dtype=bool)])[order]
         added += mids.size
@@ -513,7 +518,10 @@ def certify_response(
         a, b = lines_hz[i], lines_hz[i + 1]
         q = np.geomspace(a, b, 65) if a > 0 else np.linspace(a, b, 65)
         probes[i] = float(np.max(np.abs(F_of(q) - 1.0)))
-    _, _, d_alt = _factor(Ga, Fd)
+    d_alt = d.copy()  # lines are measured: no interpolation uncertainty there
+    between = ~is_line
+    if between.any():
+        d_alt[between] = _factor(Ga[between], Fd[between])[2]
     return _assess(
         f,
         Gf,
@@ -529,6 +537,7 @@ def certify_response(
         t_max,
         () if lo_model is None else (f"G extrapolated below {_fmt_hz(lines_hz[0])}, where T ~ I",),
         d_alt=d_alt,
+        d=d,
     )
 
 
@@ -557,6 +566,7 @@ def _assess(
     t_max: float,
     notes: tuple[str, ...],
     d_alt: np.ndarray | None = None,
+    d: np.ndarray | None = None,
 ) -> StabilityCertificate:
     """The verdict and its numbers on the final grid ``f`` (``line_idx``: grid indices of the lines;
     ``d_alt``: ``det`` with a second interpolant of ``G``, whose distance is the uncertainty)."""
@@ -595,11 +605,12 @@ def _assess(
             **common,
         )
         return explained(cert)
-    T, M, d = _factor(G, Fd)
+    if d is None:
+        d = _factor(G, Fd)[2]
     absd = np.abs(d)
     i_min = int(np.argmin(absd))
     min_dist, min_dist_hz = float(absd[i_min]), float(f[i_min])
-    t_top = float(np.linalg.norm(T[-1], 2))
+    t_top = float(np.linalg.norm(_factor(G[-1:], Fd[-1:])[0][0], 2))
     d_lo, d_hi = complex(d[0]), complex(d[-1])
     with np.errstate(divide="ignore", invalid="ignore"):
         steps = np.angle(d[1:] / d[:-1])
@@ -609,6 +620,12 @@ def _assess(
     lines_hz = f[line_idx]
     inside = _inside_unresolved(f, lines_hz, np.array(sorted(unresolved), dtype=int))
     guards: list[_Guard] = []
+    ends = sorted({int(line_idx[i]) for i in unresolved} | {int(line_idx[i + 1]) for i in unresolved})
+    T_end, M_end = {}, {}
+    if ends:
+        T_e, M_e, _ = _factor(G[ends], Fd[ends])
+        T_end = dict(zip(ends, T_e, strict=True))
+        M_end = dict(zip(ends, M_e, strict=True))
     for i, (what, step) in unresolved.items():
         a, b = int(line_idx[i]), int(line_idx[i + 1])
         dev = float(np.max(np.abs(Fd[a : b + 1] - 1.0)))
@@ -619,14 +636,14 @@ def _assess(
         kappa = peak_factor if step >= math.pi * (1 - 1e-9) else min(peak_factor, 1.0 / math.cos(step / 2))
         g_b = kappa * max(np.linalg.norm(G[a], 2), np.linalg.norm(G[b], 2))
         t_b = min(t_max, g_b / (1.0 - g_b)) if g_b < 1.0 else t_max
-        t_b = max(t_b, float(np.linalg.norm(T[a], 2)), float(np.linalg.norm(T[b], 2)))
+        t_b = max(t_b, float(np.linalg.norm(T_end[a], 2)), float(np.linalg.norm(T_end[b], 2)))
         guards.append(_Guard(a, b, what, dev, t_b))
     guard_steps = 0.0
     failed_guards = [g for g in guards if g.max_f_dev * g.t_bound >= 1.0]
     for g in guards:
         if g.max_f_dev * g.t_bound < 1.0:
-            guard_steps += float(np.sum(np.angle(np.linalg.eigvals(M[g.b]))))
-            guard_steps -= float(np.sum(np.angle(np.linalg.eigvals(M[g.a]))))
+            guard_steps += float(np.sum(np.angle(np.linalg.eigvals(M_end[g.b]))))
+            guard_steps -= float(np.sum(np.angle(np.linalg.eigvals(M_end[g.a]))))
     resolved_steps = np.where(inside, 0.0, steps)
     i_step = int(np.argmax(np.abs(resolved_steps)))
     max_step = float(abs(resolved_steps[i_step]))
