@@ -36,8 +36,15 @@ def _bank() -> FilterBank:
 
 def _truncate(plan: Plan, seconds: float) -> Plan:
     n = min(plan.n, round(seconds * plan.rate_hz))
-    return Plan(plan.name, plan.rate_hz, plan.reference[:n], plan.acceleration[:n], plan.excitation[:n],
-                plan.region[:n], plan.phase[:n])
+    return Plan(
+        plan.name,
+        plan.rate_hz,
+        plan.reference[:n],
+        plan.acceleration[:n],
+        plan.excitation[:n],
+        plan.region[:n],
+        plan.phase[:n],
+    )
 
 
 def main() -> None:
@@ -51,8 +58,10 @@ def main() -> None:
     fmu = build_fmu()
     bank = _bank()
     print(f"stage FMU {fmu}; all disturbances and noise on; pid {os.getpid()}")
-    print(f"filters: {len(FILTER_HZ)} resonances ({', '.join(f'{f:g}' for f in FILTER_HZ)} Hz) on "
-          f"{', '.join(FILTER_AXES)}; batches of {args.batch_ms:g} ms")
+    print(
+        f"filters: {len(FILTER_HZ)} resonances ({', '.join(f'{f:g}' for f in FILTER_HZ)} Hz) on "
+        f"{', '.join(FILTER_AXES)}; batches of {args.batch_ms:g} ms"
+    )
     kept: list[LoopBatch] = []
 
     def consume(b: LoopBatch) -> None:  # a minimal consumer: keep the latest batch
@@ -61,8 +70,15 @@ def main() -> None:
     for rate in (5000.0, 10000.0):
         batch = max(1, round(args.batch_ms * 1e-3 * rate))
         with StageLoop(params, rate_hz=rate, fmu_path=fmu) as loop:
-            rho = np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(
-                params, rate, loop.controller, filter_state_space(discretize(bank, rate))))))
+            rho = np.max(
+                np.abs(
+                    np.linalg.eigvals(
+                        closed_loop_matrix(
+                            params, rate, loop.controller, filter_state_space(discretize(bank, rate))
+                        )
+                    )
+                )
+            )
             for label, b in (("no filter", None), ("3 x 4 filters", bank)):
                 loop.install_filter(b)
                 best = None
@@ -74,8 +90,10 @@ def main() -> None:
                 us = best.wall_s / best.samples * 1e6
                 extra = f"  [closed loop max |eig| {rho:.6f}]" if b is not None else ""
                 rtf = best.real_time_factor
-                print(f"  free-running {rate / 1e3:4.0f} kHz, {label:13s}: {rtf:6.2f}x real time "
-                      f"({us:5.2f} us/sample, {best.stage_s:.1f} s stage in {best.wall_s:.2f} s){extra}")
+                print(
+                    f"  free-running {rate / 1e3:4.0f} kHz, {label:13s}: {rtf:6.2f}x real time "
+                    f"({us:5.2f} us/sample, {best.stage_s:.1f} s stage in {best.wall_s:.2f} s){extra}"
+                )
 
     rate = 5000.0
     batch = max(1, round(args.batch_ms * 1e-3 * rate))
@@ -85,9 +103,11 @@ def main() -> None:
         plan = _truncate(plan, args.paced_seconds)
         stats = loop.run(plan, batch_samples=batch, on_batch=consume, paced=True)
     share = stats.late_batches / max(1, stats.batches)
-    print(f"  paced 5 kHz, 3 x 4 filters, {stats.stage_s:.1f} s: {stats.late_batches}/{stats.batches} late "
-          f"batches ({100 * share:.1f} %), worst lateness {stats.worst_lateness_s * 1e3:.3f} ms, "
-          f"wall {stats.wall_s:.2f} s")
+    print(
+        f"  paced 5 kHz, 3 x 4 filters, {stats.stage_s:.1f} s: {stats.late_batches}/{stats.batches} late "
+        f"batches ({100 * share:.1f} %), worst lateness {stats.worst_lateness_s * 1e3:.3f} ms, "
+        f"wall {stats.wall_s:.2f} s"
+    )
 
 
 if __name__ == "__main__":

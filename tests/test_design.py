@@ -393,3 +393,16 @@ def test_cvxpy_solver_option_reaches_the_working_set_optimum(example, config):
         design([frd], spectra, dataclasses.replace(config, solver=f"cvxpy:{missing}"))
     with pytest.raises(ConfigError, match="design.solver must be"):
         dataclasses.replace(config, solver="mosek")
+
+
+def test_local_maxima_equal_scipy_find_peaks():
+    """The resonance picker's peak finder (no scipy.signal import at start-up) against scipy's."""
+    import scipy.signal
+    from stagehil.design.resonances import local_maxima
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        x = rng.integers(0, 4, size=int(rng.integers(1, 40))).astype(float)  # many plateaus
+        np.testing.assert_array_equal(local_maxima(x), scipy.signal.find_peaks(x)[0])
+    x = rng.standard_normal(1000)
+    np.testing.assert_array_equal(local_maxima(x), scipy.signal.find_peaks(x)[0])

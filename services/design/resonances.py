@@ -8,7 +8,23 @@ deepest dips, i.e. the largest peaks of ``1 / q_k``, at least ``min_separation_h
 from __future__ import annotations
 
 import numpy as np
-import scipy.signal
+
+
+def local_maxima(x: np.ndarray) -> np.ndarray:
+    """Indices of the local maxima of ``x`` (n,): strictly above the left neighbour and above the
+    right one after an optional plateau (its middle index, rounded down), as
+    ``scipy.signal.find_peaks(x)`` without options (not imported: it costs ~0.4 s of start-up)."""
+    x = np.asarray(x)
+    up = np.flatnonzero(x[1:-1] > x[:-2]) + 1  # candidate plateau starts
+    out = []
+    n = x.size
+    for i in up.tolist():
+        j = i + 1
+        while j < n - 1 and x[j] == x[i]:
+            j += 1
+        if j < n and x[j] < x[i] and (not out or i > out[-1][1]):
+            out.append(((i + j - 1) // 2, j - 1))
+    return np.array([m for m, _ in out], dtype=np.intp)
 
 
 def inverse_disturbance_spectrum(D_pinv: np.ndarray) -> np.ndarray:
@@ -26,7 +42,7 @@ def select_resonances(
     Raises ValueError if fewer than ``n`` separated peaks exist.
     """
     height = 1.0 / inverse_spectrum
-    peaks, _ = scipy.signal.find_peaks(height)
+    peaks = local_maxima(height)
     order = peaks[np.argsort(height[peaks])[::-1]]
     chosen: list[float] = []
     for idx in order:

@@ -636,6 +636,13 @@ def _assess(
         kappa = peak_factor if step >= math.pi * (1 - 1e-9) else min(peak_factor, 1.0 / math.cos(step / 2))
         g_b = kappa * max(np.linalg.norm(G[a], 2), np.linalg.norm(G[b], 2))
         t_b = min(t_max, g_b / (1.0 - g_b)) if g_b < 1.0 else t_max
+        # high loop gain: an unresolved dip of the smallest singular value of G is at most kappa deep,
+        # and ||T|| <= 1 + ||S|| <= 1 + 1 / (sigma_min(G) - 1) while sigma_min(G) > 1
+        s_lo = (
+            min(np.linalg.svd(G[a], compute_uv=False)[-1], np.linalg.svd(G[b], compute_uv=False)[-1]) / kappa
+        )
+        if s_lo > 1.0:
+            t_b = min(t_b, 1.0 + 1.0 / (s_lo - 1.0))
         t_b = max(t_b, float(np.linalg.norm(T_end[a], 2)), float(np.linalg.norm(T_end[b], 2)))
         guards.append(_Guard(a, b, what, dev, t_b))
     guard_steps = 0.0
