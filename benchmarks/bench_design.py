@@ -1,75 +1,136 @@
-"""Benchmark: the journal-sized 6-DOF design (n_f = 1000 objective lines on 1-20 Hz, 3000 FRD
-points: 2000 log-spaced on 0.1-3000 Hz merged with the lines, n_e = 8 regions, 3 resonant
-filters on each of x, z, theta_x, theta_y, chosen automatically).
+"""Benchmark: the 6-DOF design shape of issue 10 (FRD of 4,000 points on 0.1-3,000 Hz, the union of
+3,000 log points and the 1,000 spectra lines; n_e = 8 regions; 12 resonant filters at 3-20 Hz, three
+on each of x, z, theta_x, theta_y, chosen automatically).
 
-Prints the median wall time of the whole design (data checks, initial design, CCP, certificates,
-metrics) over 5 runs after one warm-up, the iterations and the improvement in fro_integral.
-``--baseline`` also runs the straightforward cvxpy port (every row, problem rebuilt every
-iteration, ``stagehil.design.reference``) from the same start and compares the optimum.
+Prints, for the same data and configuration:
 
-Run: ``python benchmarks/bench_design.py [--baseline]``.
+- engine: the wall time of ``stagehil.design.engine.design`` (data checks, initial design, CCP,
+  certificates, metrics), median and min over ``--runs`` runs after one warm-up, and its CPU time;
+- process: the wall time of a whole ``stagehil design`` process on the same files (interpreter start,
+  imports, file reading, the design, writing result.json), median over ``--runs``, and how much of it
+  is above the engine's own time (``elapsed_s`` in its result.json);
+- naive port: the straightforward cvxpy port (every row, problem rebuilt every iteration,
+  ``stagehil.design.reference.reference_ccp``) from the same start, its time, the ratio to the engine
+  and the relative difference of the final objective (skip with ``--no-baseline``).
+
+Run: ``python benchmarks/bench_design.py [--runs 5] [--no-baseline]``. Wall-clock figures depend on
+the machine's load; the CPU time is less sensitive to it.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
-from stagehil.design.config import AxisConfig, DesignConfig
-from stagehil.design.engine import design, prepare
-from stagehil.design.reference import reference_ccp
-from stagehil.examples import six_dof_data
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from design_cases import six_dof_case  # noqa: E402
+from stagehil.design.config import AxisConfig, DesignConfig  # noqa: E402
+from stagehil.design.engine import design, prepare  # noqa: E402
+
+DESIGN_TOML = """\
+[design]
+objective = "frobenius"
+band_hz = [1.0, 20.0]
+[axes.x]
+resonances_hz = "auto"
+n_resonances = 3
+[axes.z]
+resonances_hz = "auto"
+n_resonances = 3
+[axes.theta_x]
+resonances_hz = "auto"
+n_resonances = 3
+[axes.theta_y]
+resonances_hz = "auto"
+n_resonances = 3
+"""
 
 
-def main(runs: int = 5, baseline: bool = False) -> None:
-    frd, spectra = six_dof_data()
-    axes = {name: AxisConfig(None, 3, 0.5) for name in ("x", "z", "theta_x", "theta_y")}
-    config = DesignConfig(axes=axes)
-    design([frd], spectra, config)  # warm-up (imports, first-call overheads)
-    times, result = [], None
+def _stagehil_command() -> list[str]:
+    script = Path(sys.executable).with_name("stagehil")
+    if script.exists():
+        return [str(script)]
+    return [sys.executable, "-c", "import sys; from stagehil.cli import main; sys.exit(main())"]
+
+
+def main(runs: int = 5, baseline: bool = True) -> None:
+    _, frd, spectra = six_dof_case()
+    config = DesignConfig(axes={name: AxisConfig(None, 3, 0.5) for name in ("x", "z", "theta_x", "theta_y")})
+    design([frd], spectra, config)  # warm-up (first-call overheads)
+    times, cpu, result = [], [], None
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = design([frd], spectra, config)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     assert result is not None
     m = result.metrics
-    gain = 100.0 * (1.0 - m["optimized"].fro_integral / m["initial"].fro_integral)
-    gain0 = 100.0 * (1.0 - m["optimized"].fro_integral / m["without"].fro_integral)
     n_filters = sum(len(v) for v in result.optimized.filters.values())
+    engine = statistics.median(times)
     print(
-        f"6-DOF design: n_f objective = {spectra.n_f}, n_f FRD = {frd.n_f}, n_e = {len(spectra.regions)}, "
-        f"{n_filters} resonant filters on {len(axes)} axes"
+        f"6-DOF design: FRD {frd.n_f} points, {spectra.n_f} spectra lines, n_e = {len(spectra.regions)}, "
+        f"{n_filters} resonant filters on {len(config.axes)} axes"
     )
     print(
-        f"median wall time over {runs} runs: {statistics.median(times):.3f} s "
-        f"(min {min(times):.3f} s, max {max(times):.3f} s)"
+        f"engine:  median {engine:.3f} s, min {min(times):.3f} s over {runs} runs "
+        f"(CPU {min(cpu):.3f} s); {len(result.ccp.iterations) - 1} iterations, {result.ccp.status}"
     )
-    print(f"iterations: {len(result.ccp.iterations) - 1} ({result.ccp.status}: {result.ccp.message})")
-    print(f"final gamma: {result.ccp.iterations[-1].gamma:.8g}")
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        frd.save(d / "frd.npz")
+        spectra.save(d / "spectra.npz")
+        (d / "design.toml").write_text(DESIGN_TOML)
+        cmd = [
+            *_stagehil_command(),
+            "design",
+            "--frd",
+            str(d / "frd.npz"),
+            "--spectra",
+            str(d / "spectra.npz"),
+        ]
+        cmd += ["--config", str(d / "design.toml"), "--out", str(d / "result.json")]
+        walls, above = [], []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            walls.append(time.perf_counter() - t0)
+            if done.returncode != 0:
+                raise SystemExit(f"stagehil design failed ({done.returncode}): {done.stderr}")
+            above.append(walls[-1] - json.loads((d / "result.json").read_text())["elapsed_s"])
     print(
-        f"fro_integral: without {m['without'].fro_integral:.6g}, initial {m['initial'].fro_integral:.6g}, "
-        f"optimized {m['optimized'].fro_integral:.6g}"
+        f"process: median {statistics.median(walls):.3f} s (`stagehil design` on the same files), "
+        f"{statistics.median(above):.3f} s above the engine's own time (min {min(above):.3f} s)"
     )
-    print(f"improvement: {gain:.1f} % below initial, {gain0:.1f} % below without filters")
-    print(f"certificate (optimized): {result.stability['optimized'].verdict}")
+    print(
+        f"improvement: fro_integral {100 * (1 - m['optimized'].fro_integral / m['initial'].fro_integral):.1f} % "
+        f"below initial; certificate (optimized): {result.stability['optimized'].verdict}"
+    )
     print(result.table(unit_scale=1e9))
     if baseline:
+        from stagehil.design.reference import reference_ccp
+
         prep = prepare([frd], spectra, config)
         t0 = time.perf_counter()
         _, gammas = reference_ccp(prep.problem, prep.rho0, config.tolerance, config.max_iterations)
-        elapsed = time.perf_counter() - t0
+        naive = time.perf_counter() - t0
+        gamma = result.ccp.iterations[-1].gamma
         print(
-            f"baseline cvxpy (all rows, rebuilt each iteration): {elapsed:.2f} s, "
-            f"{len(gammas) - 1} iterations, "
-            f"final gamma {gammas[-1]:.8g} (relative difference "
-            f"{abs(gammas[-1] - result.ccp.iterations[-1].gamma) / gammas[-1]:.1e})"
+            f"naive cvxpy port (all rows, rebuilt each iteration): {naive:.2f} s, {len(gammas) - 1} iterations "
+            f"-> engine {naive / engine:.0f}x faster; final gamma {gammas[-1]:.8g} vs engine {gamma:.8g} "
+            f"(relative difference {abs(gammas[-1] - gamma) / gammas[-1]:.1e})"
         )
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5)
-    parser.add_argument("--baseline", action="store_true", help="also run the straightforward cvxpy port")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the naive cvxpy port")
     args = parser.parse_args()
-    main(args.runs, args.baseline)
+    main(args.runs, not args.no_baseline)

@@ -93,12 +93,13 @@ def test_two_identical_loops_count_every_pole(verdicts):
 
     checked = 0
     for case, cert in verdicts:
-        if case.n != 2 or cert.verdict != "unstable":
+        if case.n > 3 or cert.verdict != "unstable":
             continue
+        n = case.n
         G = case.frd.response
-        big = np.zeros((G.shape[0], 4, 4), complex)
-        big[:, :2, :2], big[:, 2:, 2:] = G, G
-        axes = AXES[:4]
+        big = np.zeros((G.shape[0], 2 * n, 2 * n), complex)
+        big[:, :n, :n], big[:, n:, n:] = G, G
+        axes = AXES[: 2 * n]
         frd = FRD(case.frd.freq_hz, big, axes, axes)
         res = [case.bank.filters[a] for a in case.frd.axes]
         bank = FilterBank(tuple(zip(axes, res + res, strict=True)))

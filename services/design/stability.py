@@ -23,14 +23,18 @@ Two things make the winding number the true count of unstable closed-loop poles:
   spent; a step left above the limit makes the verdict ``inconclusive``.
 - **Resolution guard** (:func:`unresolved_intervals`): between two adjacent FRD lines the data
   cannot vouch for ``G`` when the phase of a diagonal element ``G_kk`` or of ``det(I + G)`` steps by
-  more than ``data_phase_step``, or when ``|G_kk|`` has a peak (or ``|det(I + G)|``
-  a dip) at one line with both neighbours beyond a factor ``sqrt(2)``: a lightly damped mode may
-  sit there. Nothing measured is interpolated across such an interval. Its contribution is taken
+  more than ``data_phase_step``, when ``|G_kk|`` has a peak (or ``|det(I + G)|``
+  a dip) at one line with both neighbours beyond a factor ``sqrt(2)``, or when one of them changes
+  by more than a factor 2 between adjacent lines: a lightly damped mode may sit there. Nothing measured is interpolated across such an interval. Its contribution is taken
   from its end lines alone, which is exact when ``||T(F - I)|| < 1`` throughout it (every eigenvalue
   of ``I + T(F - I)`` then stays in the right half plane, so the phase change of ``det`` is the sum
   of the eigenvalues' principal phase changes). The data bound ``||T||`` there only under an
-  **assumption**: an unresolved peak of ``||G||`` is at most ``peak_factor`` times the larger of the
-  end lines' ``||G||`` (the line spacing is at most ``peak_factor`` half-bandwidths of the mode), and
+  **assumption**: an unresolved peak of ``||G||`` is at most ``kappa`` times the larger of the end
+  lines' ``||G||`` (``kappa = 1 / cos(step / 2)`` for a mode centred between the lines that turns the
+  phase by ``step``, ``peak_factor`` otherwise: the line spacing is at most ``peak_factor``
+  half-bandwidths), or the lines' ``||G||`` plus ``peak_factor`` times their difference (a weaker
+  mode, whose part flips between the lines), whichever is smaller; an unresolved dip of
+  ``sigma_min(G)`` is at most ``kappa`` deep; and
   ``||T|| <= t_max`` (the baseline's sensitivity ``||S|| <= t_max - 1``) wherever that does not
   already bound it below 1. If ``max_k |F_k - 1| * ||T||_bound >= 1`` anywhere in the interval the
   filter changes the loop where the data cannot vouch for it: ``inconclusive``, naming the interval.
@@ -230,6 +234,7 @@ def _axis_names(axes: Sequence[str] | None, n: int) -> list[str]:
 # the certificate
 
 DATA_PHASE_STEP = math.pi / 4  # a larger phase step between adjacent FRD lines: not resolved
+MAGNITUDE_STEP = 2.0  # a larger factor between adjacent lines (|G_kk| or |det(I + G)|): not resolved
 PEAK_FACTOR = 10.0  # assumed bound of an unresolved peak of ||G|| relative to its end lines
 T_MAX = 10.0  # assumed bound of ||T|| between lines where the peak bound does not bound it below 1
 MAX_REFINE_POINTS = 20000  # refinement budget: new points per certificate
@@ -263,8 +268,9 @@ def unresolved_intervals(
 
     ``freq_hz`` (n_f,) Hz, ``G`` (n_f, n, n) measured lines. An interval is unresolved when the phase
     of some ``G_kk`` or of ``det(I + G)`` steps by more than ``data_phase_step`` (rad)
-    between its lines, or when ``|G_kk|`` peaks (``|det(I + G)|`` dips) at one of its lines with both
-    neighbours beyond a factor ``sqrt(2)`` (a peak narrower than the line spacing). Returns
+    between its lines, when ``|G_kk|`` peaks (``|det(I + G)|`` dips) at one of its lines with both
+    neighbours beyond a factor ``sqrt(2)`` (a peak narrower than the line spacing), or when one of
+    them changes by more than ``MAGNITUDE_STEP`` (2) between the two lines. Returns
     ``{i: (what, step)}``: ``what`` names the quantity, ``step`` the largest phase step (rad; pi for
     a narrow peak).
     """
@@ -301,6 +307,13 @@ def unresolved_intervals(
             for i in pk.tolist():
                 text = f"{label} peaks at {_fmt_hz(float(freq_hz[i]))}, narrower than the line spacing"
                 flag(np.array([i - 1, i]), np.array([math.pi, math.pi]), lambda _i, t=text: t)
+        for label, v in peaks:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.abs(np.log(v[1:] / v[:-1]))
+            jump = np.flatnonzero(ratio > math.log(MAGNITUDE_STEP))
+            for i in jump.tolist():
+                text = f"{label} changes by a factor {math.exp(ratio[i]):.3g}"
+                flag(np.array([i]), np.array([math.pi]), lambda _i, t=text: t)
     return {i: (w, v) for i, (v, w) in sorted(out.items())}
 
 
@@ -634,7 +647,10 @@ def _assess(
         # a mode of damping zeta centred between lines s apart turns the phase by 2 atan(s / (2 zeta))
         # and peaks 1 / cos(step / 2) above its nearer line; at most peak_factor
         kappa = peak_factor if step >= math.pi * (1 - 1e-9) else min(peak_factor, 1.0 / math.cos(step / 2))
-        g_b = kappa * max(np.linalg.norm(G[a], 2), np.linalg.norm(G[b], 2))
+        g_line = max(np.linalg.norm(G[a], 2), np.linalg.norm(G[b], 2))
+        # the peak of ||G||: kappa times the lines' (a mode dominating G), or the lines' plus
+        # peak_factor times the change between them (a weaker mode: its part flips between the lines)
+        g_b = min(kappa * g_line, g_line + peak_factor * np.linalg.norm(G[b] - G[a], 2))
         t_b = min(t_max, g_b / (1.0 - g_b)) if g_b < 1.0 else t_max
         # high loop gain: an unresolved dip of the smallest singular value of G is at most kappa deep,
         # and ||T|| <= 1 + ||S|| <= 1 + 1 / (sigma_min(G) - 1) while sigma_min(G) > 1
