@@ -30,9 +30,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from design_cases import six_dof_case  # noqa: E402
-from stagehil.design.config import AxisConfig, DesignConfig  # noqa: E402
-from stagehil.design.engine import design, prepare  # noqa: E402
+from design_cases import six_dof_case
+from stagehil.design.config import AxisConfig, DesignConfig
+from stagehil.design.engine import design, prepare
 
 DESIGN_TOML = """\
 [design]
@@ -109,8 +109,8 @@ def main(runs: int = 5, baseline: bool = True) -> None:
         f"{statistics.median(above):.3f} s above the engine's own time (min {min(above):.3f} s)"
     )
     print(
-        f"improvement: fro_integral {100 * (1 - m['optimized'].fro_integral / m['initial'].fro_integral):.1f} % "
-        f"below initial; certificate (optimized): {result.stability['optimized'].verdict}"
+        f"improvement: fro_integral "
+        f"{100 * (1 - m['optimized'].fro_integral / m['initial'].fro_integral):.1f} % below initial; certificate (optimized): {result.stability['optimized'].verdict}"
     )
     print(result.table(unit_scale=1e9))
     if baseline:
@@ -122,8 +122,8 @@ def main(runs: int = 5, baseline: bool = True) -> None:
         naive = time.perf_counter() - t0
         gamma = result.ccp.iterations[-1].gamma
         print(
-            f"naive cvxpy port (all rows, rebuilt each iteration): {naive:.2f} s, {len(gammas) - 1} iterations "
-            f"-> engine {naive / engine:.0f}x faster; final gamma {gammas[-1]:.8g} vs engine {gamma:.8g} "
+            f"naive cvxpy port (all rows, rebuilt each iteration): {naive:.2f} s, "
+            f"{len(gammas) - 1} iterations -> engine {naive / engine:.0f}x faster; final gamma {gammas[-1]:.8g} vs engine {gamma:.8g} "
             f"(relative difference {abs(gammas[-1] - gamma) / gammas[-1]:.1e})"
         )
 

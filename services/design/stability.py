@@ -25,8 +25,9 @@ Two things make the winding number the true count of unstable closed-loop poles:
   cannot vouch for ``G`` when the phase of a diagonal element ``G_kk`` or of ``det(I + G)`` steps by
   more than ``data_phase_step``, when ``|G_kk|`` has a peak (or ``|det(I + G)|``
   a dip) at one line with both neighbours beyond a factor ``sqrt(2)``, or when one of them changes
-  by more than a factor 2 between adjacent lines: a lightly damped mode may sit there. Nothing measured is interpolated across such an interval. Its contribution is taken
-  from its end lines alone, which is exact when ``||T(F - I)|| < 1`` throughout it (every eigenvalue
+  by more than a factor 2 between adjacent lines: a lightly damped mode may sit there. Nothing
+  measured is interpolated across such an interval. Its contribution is taken from its end lines
+  alone, which is exact when ``||T(F - I)|| < 1`` throughout it (every eigenvalue
   of ``I + T(F - I)`` then stays in the right half plane, so the phase change of ``det`` is the sum
   of the eigenvalues' principal phase changes). The data bound ``||T||`` there only under an
   **assumption**: an unresolved peak of ``||G||`` is at most ``kappa`` times the larger of the end
