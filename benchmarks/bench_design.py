@@ -110,7 +110,8 @@ def main(runs: int = 5, baseline: bool = True) -> None:
     )
     print(
         f"improvement: fro_integral "
-        f"{100 * (1 - m['optimized'].fro_integral / m['initial'].fro_integral):.1f} % below initial; certificate (optimized): {result.stability['optimized'].verdict}"
+        f"{100 * (1 - m['optimized'].fro_integral / m['initial'].fro_integral):.1f} % below initial; "
+        f"certificate (optimized): {result.stability['optimized'].verdict}"
     )
     print(result.table(unit_scale=1e9))
     if baseline:
@@ -123,7 +124,8 @@ def main(runs: int = 5, baseline: bool = True) -> None:
         gamma = result.ccp.iterations[-1].gamma
         print(
             f"naive cvxpy port (all rows, rebuilt each iteration): {naive:.2f} s, "
-            f"{len(gammas) - 1} iterations -> engine {naive / engine:.0f}x faster; final gamma {gammas[-1]:.8g} vs engine {gamma:.8g} "
+            f"{len(gammas) - 1} iterations -> engine {naive / engine:.0f}x faster; "
+            f"final gamma {gammas[-1]:.8g} vs engine {gamma:.8g} "
             f"(relative difference {abs(gammas[-1] - gamma) / gammas[-1]:.1e})"
         )
 
