@@ -543,6 +543,8 @@ def run_ccp(
         rho = projection.rho.copy()
         history.append(rho.copy())
         iterations.append(Iterate(0, problem.gamma(rho), time.perf_counter() - t0, 0, projection.note))
+        if progress is not None:
+            progress(iterations[-1])
     prev_gamma = problem.gamma(rho)
     status, message = "max_iterations", f"stopped after max_iterations = {max_iterations}"
     warm: WorkingSet | None = None

@@ -25,7 +25,8 @@ Two things make the winding number the true count of unstable closed-loop poles:
   cannot vouch for ``G`` when the phase of a diagonal element ``G_kk`` or of ``det(I + G)`` steps by
   more than ``data_phase_step``, when ``|G_kk|`` has a peak (or ``|det(I + G)|``
   a dip) at one line with both neighbours beyond a factor ``sqrt(2)``, or when one of them changes
-  by more than a factor 2 between adjacent lines: a lightly damped mode may sit there. Nothing
+  by more than a factor 2 between adjacent lines (next to a phase step: that mode's flank, bounded
+  by its step): a lightly damped mode may sit there. Nothing
   measured is interpolated across such an interval. Its contribution is taken from its end lines
   alone, which is exact when ``||T(F - I)|| < 1`` throughout it (every eigenvalue
   of ``I + T(F - I)`` then stays in the right half plane, so the phase change of ``det`` is the sum
@@ -297,6 +298,7 @@ def unresolved_intervals(
             st[bad],
             lambda i, lab=label, st=st: f"the phase of {lab} steps by {math.degrees(st[i]):.0f} deg",
         )
+    phase_steps = {i: v for i, (v, _) in out.items()}
     peaks = [(f"|G[{names[k]}, {names[k]}]|", np.abs(gkk[:, k])) for k in range(n)]
     with np.errstate(divide="ignore"):
         peaks.append(("1/|det(I + G)|", 1.0 / np.abs(det_ig)))
@@ -313,8 +315,13 @@ def unresolved_intervals(
                 ratio = np.abs(np.log(v[1:] / v[:-1]))
             jump = np.flatnonzero(ratio > math.log(MAGNITUDE_STEP))
             for i in jump.tolist():
+                if i in out:  # its own phase step or a narrow peak already decides
+                    continue
+                # a jump next to a phase step is the flank of that mode (whose step bounds its peak);
+                # elsewhere it may be a weak mode whose peak the phase does not show
+                near = [phase_steps[j] for j in (i - 1, i + 1) if j in phase_steps]
                 text = f"{label} changes by a factor {math.exp(ratio[i]):.3g}"
-                flag(np.array([i]), np.array([math.pi]), lambda _i, t=text: t)
+                out[i] = (max(near), f"{text} next to a phase step") if near else (math.pi, text)
     return {i: (w, v) for i, (v, w) in sorted(out.items())}
 
 
