@@ -300,8 +300,8 @@ def unresolved_intervals(
         )
     phase_steps = {i: v for i, (v, _) in out.items()}
     peaks = [(f"|G[{names[k]}, {names[k]}]|", np.abs(gkk[:, k])) for k in range(n)]
-    with np.errstate(divide="ignore"):
-        peaks.append(("1/|det(I + G)|", 1.0 / np.abs(det_ig)))
+    with np.errstate(divide="ignore"):  # n-th root: comparable to one channel's magnitude
+        peaks.append((f"1/|det(I + G)|^(1/{n})", np.abs(det_ig) ** (-1.0 / n)))
     if n_f >= 3:
         r2 = math.sqrt(2.0)
         for label, v in peaks:
