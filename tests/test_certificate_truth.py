@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from certificate_truth import cases, filter_tf, issue_case
 from stagehil.design.engine import certify_bank
+from stagehil.design.stability import explain
 
 N_CASES = 300  # ~3-8 s on a loaded 2-core machine: the tests using them are marked slow
 
@@ -34,6 +35,10 @@ def test_issue_case_is_not_certified_stable():
     cert = certify_bank([case.frd], case.bank)
     assert cert.verdict != "stable", cert.reason
     assert cert.verdict == "inconclusive" and "Hz" in cert.reason
+    # the record names the interval holding the mode; the text is built from the record alone
+    hit = [x for x in cert.findings if x.kind == "unresolved" and x.f_lo_hz < 179.8 < x.f_hi_hz]
+    assert hit and hit[0].value > hit[0].limit
+    assert explain(cert) == cert.reason and f"{hit[0].f_lo_hz:.4g} Hz" in cert.reason
 
 
 def test_harness_frd_is_the_state_space_response():
