@@ -816,7 +816,9 @@ def explain(cert: StabilityCertificate) -> str:
         )
     else:
         shown = [x for x in cert.findings if x.kind != "unresolved"]
-        unres = [x for x in cert.findings if x.kind == "unresolved"]
+        unres = sorted(  # the worst first: furthest beyond what the data vouch for
+            (x for x in cert.findings if x.kind == "unresolved"), key=lambda x: -x.value / x.limit
+        )
         parts = [_explain_finding(x) for x in unres[:3]]
         if len(unres) > 3:
             parts.append(f"and {len(unres) - 3} more such intervals")
