@@ -477,13 +477,14 @@ def certify_response(
     parts = [lines_hz]
     if grid_hz is not None:
         g = np.asarray(grid_hz, dtype=float)
-        parts.append(g[(g > lines_hz[0]) & (g < lines_hz[-1])])
+        g = g[(g > lines_hz[0]) & (g < lines_hz[-1])]
+        j = np.clip(np.searchsorted(lines_hz, g), 1, n_l - 1)
+        near = np.minimum(np.abs(g - lines_hz[j - 1]), np.abs(g - lines_hz[j])) <= 1e-9 * g
+        parts.append(g[~near])  # a point on top of a line is that line
     if lo_model is not None:
         parts.append(np.geomspace(extend_below[0], lines_hz[0], 200)[:-1])
     f = np.unique(np.concatenate(parts))
-    f = f[np.concatenate([[True], np.diff(f) > 1e-12 * f[1:]])]
-    is_line = np.zeros(f.size, dtype=bool)
-    is_line[np.searchsorted(f, lines_hz)] = True
+    is_line = np.isin(f, lines_hz)
     Gf = np.empty((f.size, n, n), dtype=np.complex128)
     Gf[is_line] = G  # measured values exactly
     if (~is_line).any():
