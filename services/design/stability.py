@@ -22,11 +22,12 @@ Two things make the winding number the true count of unstable closed-loop poles:
   refinement budget (``max_refine_points`` new points, ``max_refine_rounds`` bisection rounds) is
   spent; a step left above the limit makes the verdict ``inconclusive``.
 - **Resolution guard** (:func:`unresolved_intervals`): between two adjacent FRD lines the data
-  cannot vouch for ``G`` when the phase of a diagonal element ``G_kk`` or of ``det(I + G)`` steps by
-  more than ``data_phase_step``, when ``|G_kk|`` has a peak (or ``|det(I + G)|``
-  a dip) at one line with both neighbours beyond a factor ``sqrt(2)``, or when one of them changes
-  by more than a factor 2 between adjacent lines (next to a phase step: that mode's flank, bounded
-  by its step): a lightly damped mode may sit there. Nothing
+  cannot vouch for ``G`` when, for ``G_kk``, ``1 + G_kk`` or the coupling's share of the baseline
+  ``det(I + G) / prod_k (1 + G_kk)``, the phase steps by more than ``data_phase_step``, the magnitude
+  peaks (or dips) at one line with both neighbours beyond a factor ``sqrt(2)``, or it changes
+  between the lines by more than a factor 1.8 beyond what a slope of 80 dB/decade explains (next
+  to a phase step: that mode's flank, bounded by its step): a lightly damped mode may sit there.
+  Nothing
   measured is interpolated across such an interval. Its contribution is taken from its end lines
   alone, which is exact when ``||T(F - I)|| < 1`` throughout it (every eigenvalue
   of ``I + T(F - I)`` then stays in the right half plane, so the phase change of ``det`` is the sum
@@ -236,7 +237,8 @@ def _axis_names(axes: Sequence[str] | None, n: int) -> list[str]:
 # the certificate
 
 DATA_PHASE_STEP = math.pi / 4  # a larger phase step between adjacent FRD lines: not resolved
-MAGNITUDE_STEP = 2.0  # a larger factor between adjacent lines (|G_kk| or |det(I + G)|): not resolved
+MAGNITUDE_STEP = 1.8  # a larger factor between adjacent lines (beyond the slope): not resolved
+MAX_SLOPE = 4.0  # the steepest smooth slope of |G_kk|, 1/|1 + G_kk| (decades per decade, 80 dB/dec)
 PEAK_FACTOR = 10.0  # assumed bound of an unresolved peak of ||G|| relative to its end lines
 T_MAX = 10.0  # assumed bound of ||T|| between lines where the peak bound does not bound it below 1
 MAX_REFINE_POINTS = 20000  # refinement budget: new points per certificate
@@ -269,10 +271,11 @@ def unresolved_intervals(
     """FRD intervals ``[freq_hz[i], freq_hz[i + 1]]`` whose data do not resolve the baseline loop.
 
     ``freq_hz`` (n_f,) Hz, ``G`` (n_f, n, n) measured lines. An interval is unresolved when the phase
-    of some ``G_kk`` or of ``det(I + G)`` steps by more than ``data_phase_step`` (rad)
+    of one of the quantities below steps by more than ``data_phase_step`` (rad)
     between its lines, when ``|G_kk|`` peaks (``|det(I + G)|`` dips) at one of its lines with both
     neighbours beyond a factor ``sqrt(2)`` (a peak narrower than the line spacing), or when one of
-    them changes by more than ``MAGNITUDE_STEP`` (2) between the two lines. Returns
+    them changes by more than ``MAGNITUDE_STEP`` beyond a slope of ``MAX_SLOPE`` between the two
+    lines. The quantities: ``G_kk``, ``1 + G_kk`` and ``det(I + G) / prod_k (1 + G_kk)``. Returns
     ``{i: (what, step)}``: ``what`` names the quantity, ``step`` the largest phase step (rad; pi for
     a narrow peak).
     """
@@ -288,8 +291,14 @@ def unresolved_intervals(
             if i not in out or v > out[i][0]:
                 out[i] = (v, what(i))
 
+    one_g = 1.0 + gkk  # the SISO return differences
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coupling = det_ig / np.prod(one_g, axis=1)  # the coupling's share of det(I + G)
+    coupling = np.where(np.isfinite(coupling), coupling, 0.0)
     series = [(f"G[{names[k]}, {names[k]}]", gkk[:, k]) for k in range(n)]
-    series += [("det(I + G)", det_ig)]
+    series += [(f"1 + G[{names[k]}, {names[k]}]", one_g[:, k]) for k in range(n)]
+    if n > 1:
+        series += [("det(I + G) / prod_k (1 + G_kk)", coupling)]
     for label, v in series:
         st = _phase_steps(v)
         bad = np.flatnonzero(st > data_phase_step)
@@ -300,8 +309,10 @@ def unresolved_intervals(
         )
     phase_steps = {i: v for i, (v, _) in out.items()}
     peaks = [(f"|G[{names[k]}, {names[k]}]|", np.abs(gkk[:, k])) for k in range(n)]
-    with np.errstate(divide="ignore"):  # n-th root: comparable to one channel's magnitude
-        peaks.append((f"1/|det(I + G)|^(1/{n})", np.abs(det_ig) ** (-1.0 / n)))
+    with np.errstate(divide="ignore"):
+        peaks += [(f"1/|1 + G[{names[k]}, {names[k]}]|", 1.0 / np.abs(one_g[:, k])) for k in range(n)]
+        if n > 1:
+            peaks.append(("1/|det(I + G) / prod_k (1 + G_kk)|", 1.0 / np.abs(coupling)))
     if n_f >= 3:
         r2 = math.sqrt(2.0)
         for label, v in peaks:
@@ -310,10 +321,12 @@ def unresolved_intervals(
             for i in pk.tolist():
                 text = f"{label} peaks at {_fmt_hz(float(freq_hz[i]))}, narrower than the line spacing"
                 flag(np.array([i - 1, i]), np.array([math.pi, math.pi]), lambda _i, t=text: t)
+        log_df = np.abs(np.log(freq_hz[1:] / np.maximum(freq_hz[:-1], 1e-300)))
         for label, v in peaks:
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = np.abs(np.log(v[1:] / v[:-1]))
-            jump = np.flatnonzero(ratio > math.log(MAGNITUDE_STEP))
+            # beyond what a smooth slope of up to MAX_SLOPE decades per decade explains
+            jump = np.flatnonzero(ratio - MAX_SLOPE * log_df > math.log(MAGNITUDE_STEP))
             for i in jump.tolist():
                 if i in out:  # its own phase step or a narrow peak already decides
                     continue
