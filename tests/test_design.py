@@ -406,3 +406,20 @@ def test_local_maxima_equal_scipy_find_peaks():
         np.testing.assert_array_equal(local_maxima(x), scipy.signal.find_peaks(x)[0])
     x = rng.standard_normal(1000)
     np.testing.assert_array_equal(local_maxima(x), scipy.signal.find_peaks(x)[0])
+
+
+def test_peak_densification_looks_at_every_interval_near_the_peak():
+    """Issue 10: the union of two grids put two lines 0.011 Hz apart around a 3.3 Hz peak
+    (zeta = 0.01, bandwidth 0.066 Hz) with wide intervals on both sides; the peak must still be
+    densified across +-5 bandwidths."""
+    from stagehil.design.engine import certification_grid
+    from stagehil.filters import Resonance
+
+    model = two_dof_model()
+    f = np.union1d(np.logspace(-1, np.log10(3000.0), 300), [3.287, 3.298])
+    frd = FRD(f, model.open_loop(f), model.axes, model.axes)
+    r = Resonance(3.293, 0.01, 0.1, 0.01)
+    grid = certification_grid(frd, [r])
+    bw = 2 * r.zeta * r.f_hz
+    window = grid[(grid > r.f_hz - 5 * bw) & (grid < r.f_hz + 5 * bw)]
+    assert window.size >= 70 and np.max(np.diff(window)) <= bw / 8 * (1 + 1e-9)
