@@ -409,14 +409,15 @@ def test_local_maxima_equal_scipy_find_peaks():
 
 
 def test_peak_densification_looks_at_every_interval_near_the_peak():
-    """Issue 10: the union of two grids put two lines 0.011 Hz apart around a 3.3 Hz peak
-    (zeta = 0.01, bandwidth 0.066 Hz) with wide intervals on both sides; the peak must still be
-    densified across +-5 bandwidths."""
+    """Issue 10: the union of two grids put two lines 0.006 Hz apart around a 3.3 Hz peak
+    (zeta = 0.01, bandwidth 0.066 Hz, 8 lines per bandwidth need 0.008 Hz) with wide intervals on
+    both sides (the old rule looked at that interval only); the peak must still be densified across
+    +-5 bandwidths."""
     from stagehil.design.engine import certification_grid
     from stagehil.filters import Resonance
 
     model = two_dof_model()
-    f = np.union1d(np.logspace(-1, np.log10(3000.0), 300), [3.287, 3.298])
+    f = np.union1d(np.logspace(-1, np.log10(3000.0), 300), [3.290, 3.296])
     frd = FRD(f, model.open_loop(f), model.axes, model.axes)
     r = Resonance(3.293, 0.01, 0.1, 0.01)
     grid = certification_grid(frd, [r])
