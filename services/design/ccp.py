@@ -1,5 +1,5 @@
 """The iterative convex optimization of the journal paper (Algorithm 1): the concave-convex
-procedure (CCP), each step a linear program (plus cones for the optional lower bound).
+procedure (CCP), each step a linear program (plus cones for the optional upper bound).
 
 Decision variables: the numerator coefficients ``rho`` of every designed axis, stacked axis after
 axis as ``[rho1_1, rho2_1, rho1_2, ...]`` (``stagehil.filters`` ordering). With ``phi_j`` the
@@ -69,7 +69,7 @@ class LoopConstraints:
     g: np.ndarray  # G_jj (n_c,)
     phi: np.ndarray  # basis (n_c, p_j)
     ws: np.ndarray  # |w_s| (n_c,)
-    wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without a lower bound
+    wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without an upper bound (v_u)
 
     def with_points(self, idx: np.ndarray, other: LoopConstraints) -> LoopConstraints:
         """This loop with the points ``idx`` of ``other`` (same axis, finer grid) appended (not sorted:
@@ -194,7 +194,7 @@ class DesignProblem:
                 ),
             ]
             if loop.wu is not None:
-                checks.append(("lower bound |1 + G F| <= |w_u|", loop.wu - np.abs(z), loop.ws, "|w_u|"))
+                checks.append(("upper bound |1 + G F| <= |w_u| (v_u)", loop.wu - np.abs(z), loop.ws, "|w_u|"))
             for what, margin, ref, bound in checks:
                 i = int(np.argmin(margin / ref))
                 if margin[i] < 0:
@@ -327,7 +327,11 @@ class DesignProblem:
                 m = np.stack([np.real(z0[keep]), np.imag(z0[keep])], axis=1)
                 cones.append(
                     ConeBlock(
-                        f"lower bound {name} FRD {loop.frd}", M, m, loop.wu[keep] * (1 - _MARGIN), axis=name
+                        f"upper bound (v_u) {name} FRD {loop.frd}",
+                        M,
+                        m,
+                        loop.wu[keep] * (1 - _MARGIN),
+                        axis=name,
                     )
                 )
         for hf in self.hf:
