@@ -375,6 +375,7 @@ def test_hf_gain_max_keeps_the_filters_near_one_at_high_frequency(example, confi
         dataclasses.replace(config, hf_gain_max=0.9, hf_from_hz=60.0)
 
 
+@pytest.mark.slow  # every CCP step through cvxpy: ~3-5 s
 def test_cvxpy_solver_option_reaches_the_working_set_optimum(example, config):
     """solver = "cvxpy:CLARABEL" runs every step through the cvxpy formulation; same optimum as the
     default working set. An uninstalled solver is a ConfigError naming the installed ones."""
