@@ -425,3 +425,17 @@ def test_peak_densification_looks_at_every_interval_near_the_peak():
     bw = 2 * r.zeta * r.f_hz
     window = grid[(grid > r.f_hz - 5 * bw) & (grid < r.f_hz + 5 * bw)]
     assert window.size >= 70 and np.max(np.diff(window)) <= bw / 8 * (1 + 1e-9)
+
+
+def test_highs_and_clarabel_working_sets_agree(example, config, monkeypatch):
+    """The pure LP goes to HiGHS (warm-started dual simplex); the Clarabel path (used with cones, or
+    without highspy) reaches the same optimum on the same subproblems."""
+    from stagehil.design import lp
+
+    frd, spectra = example
+    res = design([frd], spectra, config)
+    problem = prepare([frd], spectra, config).problem
+    highs = [_solve_step(problem, rho, None)[0][-1] for rho in (res.ccp.history[0], res.ccp.history[-1])]
+    monkeypatch.setattr(lp, "_new_highs", lambda: None)
+    clar = [_solve_step(problem, rho, None)[0][-1] for rho in (res.ccp.history[0], res.ccp.history[-1])]
+    np.testing.assert_allclose(highs, clar, rtol=1e-6)

@@ -1,15 +1,20 @@
-"""One convex subproblem of the CCP, solved by Clarabel on a working set of rows.
+"""One convex subproblem of the CCP, solved on a working set of rows (HiGHS dual simplex for a
+pure LP, Clarabel when there are cones).
 
 The subproblem is ``maximize c @ x`` subject to linear rows ``A x <= b`` (grouped in blocks that
 run along a frequency grid) and optional second-order cones ``||M_i x - m_i||_2 <= r_i`` (2-D,
 one per frequency). Most rows are far from active, so the problem is solved on a small working
 set (the rows nearest to activity at the current point, plus local minima of their slack along
 frequency); the solution is then checked against *every* row and the violated ones are added
-until none is violated. The result is the optimum of the full problem.
+until none is violated. The result is the optimum of the full problem. A pure LP (no cones) is
+solved with HiGHS's dual simplex, the added rows appended to the same model so each round starts
+from the previous basis; with cones (``v_u``, ``hf_gain_max``) Clarabel solves every round.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass
 
 import clarabel
@@ -109,6 +114,69 @@ def _add(mask: np.ndarray, idx: np.ndarray) -> int:
     return new
 
 
+_HIGHS_STATUS = {"kInfeasible": "PrimalInfeasible", "kUnbounded": "DualInfeasible"}
+_highs_started = False
+
+
+def _new_highs():
+    """A silent HiGHS instance, or None if highspy is not installed."""
+    global _highs_started
+    try:
+        import highspy
+    except ImportError:
+        return None
+    if _highs_started:
+        h = highspy.Highs()
+    else:
+        # the first instance prints a banner on the C-level stdout: keep it out of our output
+        sys.stdout.flush()
+        saved = os.dup(1)
+        try:
+            with open(os.devnull, "wb") as null:
+                os.dup2(null.fileno(), 1)
+                h = highspy.Highs()
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+        _highs_started = True
+    h.setOptionValue("output_flag", False)
+    h.setOptionValue("primal_feasibility_tolerance", 1e-10)
+    h.setOptionValue("dual_feasibility_tolerance", 1e-10)
+    return h
+
+
+class _HighsLP:
+    """The working-set LP ``max c @ x, A x <= b`` in one HiGHS model: rows are only ever appended,
+    so every re-solve warm-starts from the previous basis."""
+
+    def __init__(self, h, c: np.ndarray) -> None:
+        import highspy
+
+        self.h, self.n, self.inf = h, c.size, highspy.kHighsInf
+        self.optimal = highspy.HighsModelStatus.kOptimal
+        h.addVars(self.n, np.full(self.n, -self.inf), np.full(self.n, self.inf))
+        h.changeColsCost(self.n, np.arange(self.n, dtype=np.int32), -np.asarray(c, dtype=float))
+
+    def add_rows(self, A: np.ndarray, b: np.ndarray) -> None:
+        k = b.size
+        if k:
+            starts = np.arange(0, k * self.n, self.n, dtype=np.int32)
+            index = np.tile(np.arange(self.n, dtype=np.int32), k)
+            self.h.addRows(
+                k, np.full(k, -self.inf), b, k * self.n, starts, index, np.ascontiguousarray(A).ravel()
+            )
+
+    def solve(self, rounds: int) -> np.ndarray:
+        self.h.run()
+        status = self.h.getModelStatus()
+        if status != self.optimal:
+            name = str(status).split(".")[-1]
+            name = _HIGHS_STATUS.get(name, name)
+            rows = self.h.getNumRow()
+            raise SubproblemError(name, f"HiGHS: {name} on {rows} rows (working-set round {rounds})")
+        return np.asarray(self.h.getSolution().col_value)
+
+
 def solve_subproblem(
     c: np.ndarray,
     rows: list[RowBlock],
@@ -148,11 +216,27 @@ def solve_subproblem(
             mask[warm.cones[j]] = True
         cone_mask.append(mask)
 
+    highs = _new_highs() if not cones else None
+    lp = _HighsLP(highs, c) if highs is not None else None
+    in_model = [np.zeros_like(mask) for mask in lin_mask]  # rows already in the HiGHS model
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     settings.presolve_enable = False
     P = sp.csc_matrix((n_x, n_x))
     for rounds in range(1, max_rounds + 1):
+        if lp is not None:
+            new = [mask & ~done for mask, done in zip(lin_mask, in_model, strict=True)]
+            lp.add_rows(
+                np.vstack([blk.A[m] for blk, m in zip(rows, new, strict=True)]),
+                np.concatenate([blk.b[m] for blk, m in zip(rows, new, strict=True)]),
+            )
+            for done, mask in zip(in_model, lin_mask, strict=True):
+                done |= mask
+            x = lp.solve(rounds)
+            near = _settle(rows, lin_mask, cones, cone_mask, x, check_tol, window, stencil)
+            if near is not None:
+                return SubproblemSolution(x, rounds, near)
+            continue
         A_parts = [blk.A[mask] for blk, mask in zip(rows, lin_mask, strict=True)]
         b_parts = [blk.b[mask] for blk, mask in zip(rows, lin_mask, strict=True)]
         n_lin = sum(a.shape[0] for a in A_parts)
@@ -173,19 +257,37 @@ def solve_subproblem(
         if status not in ("Solved", "AlmostSolved"):
             raise SubproblemError(status, f"Clarabel: {status} on {b.size} rows (working-set round {rounds})")
         x = np.asarray(sol.x)
-        added = 0
-        for blk, mask in zip(rows, lin_mask, strict=True):
-            added += _add(mask, _violated(blk.A @ x - blk.b, check_tol))
-        for blk, mask in zip(cones, cone_mask, strict=True):
-            added += _add(mask, _violated(-_cone_slack(blk, x), check_tol))
-        if not added:
-            near = tuple(
-                _widen(np.flatnonzero(mask & (blk.b - blk.A @ x < window)), blk.b.size, stencil)
-                for blk, mask in zip(rows, lin_mask, strict=True)
-            )
-            near_c = tuple(
-                np.flatnonzero(mask & (_cone_slack(blk, x) < window))
-                for blk, mask in zip(cones, cone_mask, strict=True)
-            )
-            return SubproblemSolution(x, rounds, WorkingSet(near, near_c))
+        near = _settle(rows, lin_mask, cones, cone_mask, x, check_tol, window, stencil)
+        if near is not None:
+            return SubproblemSolution(x, rounds, near)
     raise SubproblemError("MaxRounds", f"working set did not settle in {max_rounds} rounds")
+
+
+def _settle(
+    rows: list[RowBlock],
+    lin_mask: list[np.ndarray],
+    cones: list[ConeBlock],
+    cone_mask: list[np.ndarray],
+    x: np.ndarray,
+    check_tol: float,
+    window: float,
+    stencil: int,
+) -> WorkingSet | None:
+    """Add the rows and cones ``x`` violates to the working set; if there are none, the final working
+    set (the rows near activity at ``x``), else None."""
+    added = 0
+    for blk, mask in zip(rows, lin_mask, strict=True):
+        added += _add(mask, _violated(blk.A @ x - blk.b, check_tol))
+    for blk, mask in zip(cones, cone_mask, strict=True):
+        added += _add(mask, _violated(-_cone_slack(blk, x), check_tol))
+    if added:
+        return None
+    near = tuple(
+        _widen(np.flatnonzero(mask & (blk.b - blk.A @ x < window)), blk.b.size, stencil)
+        for blk, mask in zip(rows, lin_mask, strict=True)
+    )
+    near_c = tuple(
+        np.flatnonzero(mask & (_cone_slack(blk, x) < window))
+        for blk, mask in zip(cones, cone_mask, strict=True)
+    )
+    return WorkingSet(near, near_c)
