@@ -7,10 +7,9 @@ filters (robust design).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from stagehil import formats
@@ -19,17 +18,20 @@ from stagehil.design.ccp import (
     CCPResult,
     DesignedAxis,
     DesignProblem,
+    HighFrequencyBound,
     Iterate,
     LoopConstraints,
+    StepSolver,
     build_problem,
+    cvxpy_step,
     run_ccp,
     sensitivity_weights,
 )
-from stagehil.design.config import DesignConfig
+from stagehil.design.config import ConfigError, DesignConfig
 from stagehil.design.initial import initial_filters
 from stagehil.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
 from stagehil.design.resonances import inverse_disturbance_spectrum, select_resonances
-from stagehil.design.stability import StabilityCertificate, certify
+from stagehil.design.stability import StabilityCertificate, certify_response, worst_of
 from stagehil.filters import FilterBank, Resonance, resonant_basis
 from stagehil.frd import FRD, interpolate_response
 from stagehil.spectra import Spectra, pair
@@ -49,6 +51,8 @@ class DesignResult:
     ccp: CCPResult
     elapsed_s: float
     config: DesignConfig
+    # worst ratio of each constraint to its bound on the check grid, per bank ("initial" | "optimized")
+    constraints: dict[str, dict] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -57,6 +61,50 @@ class DesignResult:
     def table(self, unit_scale: float = 1.0) -> str:
         """Table-I-style comparison (per-axis RMS and normalized Frobenius figure)."""
         return comparison_table(self.metrics, self.axes, unit_scale=unit_scale)
+
+    @property
+    def projected(self) -> FilterBank | None:
+        """The infeasible initial bank projected onto the feasible set (None if it was feasible)."""
+        proj = self.ccp.projection
+        if proj is None:
+            return None
+        bank = self.initial
+        start = 0
+        for axis in bank.axes:
+            size = 2 * bank.n_resonances(axis)
+            bank = bank.with_rho(axis, proj.rho[start : start + size])
+            start += size
+        return bank
+
+    def _projection_json(self) -> dict | None:
+        proj = self.ccp.projection
+        if proj is None:
+            return None
+        assert self.projected is not None
+        return {
+            "violation": proj.violation,
+            "max_deviation": proj.max_deviation,
+            "lps": proj.lps,
+            "note": proj.note,
+            "filters": self.projected.to_json(),
+        }
+
+    def _hf_guard_json(self) -> dict | None:
+        """The ``hf_gain_max`` option: its settings, the largest ``|F_k|`` above ``hf_from_hz`` of each
+        bank (on the constraint grid) and the FRD intervals above it the certificate found unresolved."""
+        if self.config.hf_gain_max is None:
+            return None
+        v = self.config.hf_gain_max
+        return {
+            "hf_gain_max": v,
+            "hf_from_hz": self.config.hf_from_hz,
+            "max_gain": {k: c["hf_gain"]["ratio"] * v for k, c in self.constraints.items() if "hf_gain" in c},
+            "unresolved_hz": [
+                list(iv)
+                for iv in self.stability["optimized"].unresolved_hz
+                if iv[1] >= self.config.hf_from_hz
+            ],
+        }
 
     def to_json(self) -> dict:
         return {
@@ -72,6 +120,9 @@ class DesignResult:
                 for it in self.ccp.iterations
             ],
             "stability": {k: v.to_dict() for k, v in self.stability.items()},
+            "constraints": self.constraints,
+            "initial_projection": self._projection_json(),
+            "hf_guard": self._hf_guard_json(),
             "elapsed_s": self.elapsed_s,
         }
 
@@ -169,12 +220,30 @@ def certification_grid(
     extra = [f, log[sparse]]
     for r in resonances:
         bandwidth = 2.0 * r.zeta * r.f_hz
-        i = int(np.clip(np.searchsorted(f, r.f_hz), 1, f.size - 1))
-        if f[i] - f[i - 1] > bandwidth / points_per_bandwidth:
+        # every FRD interval that overlaps the peak window counts (not only the one holding f_r)
+        i0 = int(np.clip(np.searchsorted(f, r.f_hz - widths * bandwidth), 1, f.size - 1))
+        i1 = int(np.clip(np.searchsorted(f, r.f_hz + widths * bandwidth), 1, f.size - 1))
+        if np.max(f[i0 : i1 + 1] - f[i0 - 1 : i1]) > bandwidth / points_per_bandwidth:
             n = int(2 * widths * points_per_bandwidth) + 1
             extra.append(r.f_hz + bandwidth * np.linspace(-widths, widths, n))
     grid = np.unique(np.concatenate(extra))
     return grid[(grid >= f[0]) & (grid <= f[-1])]
+
+
+def check_grid(
+    grid: np.ndarray, resonances: Sequence[Resonance], widths: float = 10.0, per_interval: int = 8
+) -> np.ndarray:
+    """The finer grid the constraints are checked on after every solve (Hz): every interval of the
+    constraint ``grid`` split in two, and in ``per_interval`` parts within ``+- widths`` half-power
+    bandwidths of a filter peak (where ``F`` changes fastest)."""
+    lo, hi = grid[:-1], grid[1:]
+    near = np.zeros(lo.size, dtype=bool)
+    for r in resonances:
+        bw = 2.0 * r.zeta * r.f_hz
+        near |= (hi >= r.f_hz - widths * bw) & (lo <= r.f_hz + widths * bw)
+    t = np.linspace(0.0, 1.0, per_interval + 1)[1:-1]
+    parts = [grid, 0.5 * (lo + hi), (lo[near, None] + t[None, :] * (hi - lo)[near, None]).ravel()]
+    return np.unique(np.concatenate(parts))
 
 
 LOW_EXTENSION_DECADES = 3.0
@@ -200,27 +269,29 @@ def low_frequency_extension(frd: FRD, points: int = 200) -> tuple[np.ndarray, np
 
 
 def certify_bank(frds: Sequence[FRD], bank: FilterBank) -> StabilityCertificate:
-    """Worst-case certificate over every FRD (each on its own grid, densified at the resonances and,
-    where the data allows, extended below the lowest line: ``low_frequency_extension``)."""
-    worst: StabilityCertificate | None = None
-    rank = {"stable": 0, "inconclusive": 1, "unstable": 2}
+    """Worst-case certificate over every FRD: each on its measured lines plus points across the
+    filter peaks, refined adaptively (``stability.certify_response``) and, where the data allow,
+    extended below the lowest line (``low_frequency_extension``)."""
+    certs = []
+    resonances = [r for res in bank.filters.values() for r in res]
     for i, frd in enumerate(frds):
-        grid = certification_grid(frd, [r for res in bank.filters.values() for r in res])
-        G = frd.at(grid)
         low = low_frequency_extension(frd)
+        extend = None
         if low is not None:
-            grid, G = np.concatenate([low[0], grid]), np.concatenate([low[1], G])
-        cert = certify(grid, G, bank.response(grid, frd.axes), frd.axes)
-        if low is not None:
-            cert = dataclasses.replace(
-                cert, reason=f"{cert.reason} [G extrapolated below {frd.freq_hz[0]:.3g} Hz, where T ~ I]"
-            )
+            f0, g0 = frd.freq_hz[0], frd.response[0]
+            extend = (float(low[0][0]), lambda f, f0=f0, g0=g0: g0[None] * ((f0 / f) ** 2)[:, None, None])
+        cert = certify_response(
+            frd.freq_hz,
+            frd.response,
+            lambda f, frd=frd: bank.response(f, frd.axes),
+            frd.axes,
+            grid_hz=certification_grid(frd, resonances),
+            extend_below=extend,
+        )
         if len(frds) > 1:
-            cert = dataclasses.replace(cert, reason=f"FRD {i} ({frd.source}): {cert.reason}")
-        if worst is None or rank[cert.verdict] > rank[worst.verdict]:
-            worst = cert
-    assert worst is not None
-    return worst
+            cert = cert.with_note(f"FRD {i} ({frd.source})")
+        certs.append(cert)
+    return certs[0] if len(certs) == 1 else worst_of(certs)
 
 
 @dataclass(frozen=True)
@@ -272,14 +343,34 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
         for name, freqs in resonances.items()
     )
     phi_obj = [resonant_basis(band.freq_hz, a.f_hz, a.zeta) for a in designed]
-    loops = []
+    loops, checks = [], []
     for m, frd in enumerate(frds):
         for i, a in enumerate(designed):
             grid = certification_grid(frd, init.filters[a.name])  # densified across this axis' peaks
             g = interpolate_response(frd.freq_hz, frd.response[:, a.index, a.index], grid, frd.source)
             ws, wu = sensitivity_weights(g, config.v_s, config.v_u)
             loops.append(LoopConstraints(m, i, grid, g, resonant_basis(grid, a.f_hz, a.zeta), ws, wu))
-    problem = build_problem(config.objective, designed, G_obj, D_pinv, w, phi_obj, loops)
+            peak = int(np.argmin(np.abs(1.0 + g)))
+            fine = check_grid(grid, init.filters[a.name])
+            g_f = interpolate_response(frd.freq_hz, frd.response[:, a.index, a.index], fine, frd.source)
+            ws_f, wu_f = sensitivity_weights(
+                g_f, config.v_s, config.v_u, fine, (float(grid[peak]), float(abs(1.0 + g[peak])))
+            )
+            checks.append(LoopConstraints(m, i, fine, g_f, resonant_basis(fine, a.f_hz, a.zeta), ws_f, wu_f))
+    hf = []
+    if config.hf_gain_max is not None:
+        for i, a in enumerate(designed):
+            grid = loops[i].freq_hz  # the nominal FRD's constraint grid of this axis
+            above = grid[grid >= config.hf_from_hz]
+            if above.size:
+                above = np.union1d([config.hf_from_hz], above)
+            if above.size == 0:
+                raise DataError(
+                    f"design.hf_from_hz = {config.hf_from_hz} Hz is above the FRD band (top "
+                    f"{nominal.freq_hz[-1]} Hz): no frequency to bound |F| on"
+                )
+            hf.append(HighFrequencyBound(i, above, resonant_basis(above, a.f_hz, a.zeta), config.hf_gain_max))
+    problem = build_problem(config.objective, designed, G_obj, D_pinv, w, phi_obj, loops, checks, hf)
     return PreparedDesign(
         problem, init, designed, spectra.freq_hz, G_all, disturbance(G_all, spectra.spectra), w
     )
@@ -307,6 +398,22 @@ def _certified_fallback(
     return bank, certify_bank(frds, bank)
 
 
+def step_solver(solver: str) -> StepSolver | None:
+    """The CCP step of ``design.solver``: None (the working-set LP) or the cvxpy formulation with an
+    installed cvxpy solver; ConfigError naming the installed ones otherwise."""
+    if solver == "working-set":
+        return None
+    name = solver.split(":", 1)[1].strip().upper()
+    import cvxpy
+
+    installed = cvxpy.installed_solvers()
+    if name not in installed:
+        raise ConfigError(
+            f"design.solver = {solver!r}: cvxpy solver {name!r} is not installed; installed: {installed}"
+        )
+    return cvxpy_step(name)
+
+
 def design(
     frds: Sequence[FRD],
     spectra: Spectra,
@@ -317,6 +424,7 @@ def design(
     reported in ``result.ccp.status == "failed"`` with the best feasible filters found.
     """
     t0 = time.perf_counter()
+    step = step_solver(config.solver)
     prep = prepare(frds, spectra, config)
     axes = frds[0].axes
     result = run_ccp(
@@ -325,6 +433,7 @@ def design(
         tolerance=config.tolerance,
         max_iterations=config.max_iterations,
         progress=progress,
+        step=step,
     )
     optimized = prep.bank(result.rho)
     cert_opt = certify_bank(frds, optimized)
@@ -333,9 +442,23 @@ def design(
     metrics = {
         "without": prep.evaluate(None, axes),
         "initial": prep.evaluate(prep.initial, axes),
-        "optimized": prep.evaluate(optimized, axes),
     }
+    if result.projection is not None:
+        metrics["projected"] = prep.evaluate(prep.bank(result.projection.rho), axes)
+    metrics["optimized"] = prep.evaluate(optimized, axes)
     stability = {"initial": certify_bank(frds, prep.initial), "optimized": cert_opt}
+    constraints = {
+        "initial": prep.problem.worst_ratios(prep.rho0),
+        "optimized": prep.problem.worst_ratios(result.rho),
+    }
     return DesignResult(
-        axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config
+        axes,
+        prep.initial,
+        optimized,
+        metrics,
+        stability,
+        result,
+        time.perf_counter() - t0,
+        config,
+        constraints,
     )
