@@ -13,12 +13,15 @@ Key expressions (``<id>`` is a stage id, e.g. ``s1``):
 Signal batch encoding (``stagehil.signals/1``), for subscribers that are not ours: the payload is
 a row-major ``(rows, len(columns))`` matrix of little-endian float64; the attachment is UTF-8
 JSON ``{"format": "stagehil.signals/1", "stage": id, "seq": n, "experiment": str, "rows": r,
-"columns": [...], "dropped": k, "last": bool}``: ``seq`` counts every batch the stage produced
-(a gap means lost batches), ``dropped`` how many the publisher itself had to drop so far (slow
-subscriber), ``last`` marks the final batch of an experiment. Columns, in order: ``t`` (stage
-time, s), ``reference.<axis>``, ``error.<axis>``, ``plant_input.<axis>`` (the input of the open
-loop G, after the excitation is added), ``excitation.<axis>``, ``region`` (0 = none, 1..8) and
-``phase`` (see ``PHASES``), with axes in ``stagehil.axes.AXES`` order. Decode with
+"columns": [...], "dropped": k, "last": bool, "wall_time": s}``: ``seq`` counts every batch the
+stage produced (a gap means lost batches), ``dropped`` how many the publisher itself had to drop
+so far (paced stage, full queue), ``last`` marks the final batch of an experiment, ``wall_time``
+is the publisher's wall clock (Unix time, s) when the stage handed the batch over (receive time
+minus ``wall_time`` is the latency, on one host or with synchronized clocks); every sample also
+carries a Zenoh timestamp (``sample.timestamp``, taken when it is put). Columns, in order: ``t``
+(stage time, s), ``reference.<axis>``, ``error.<axis>``, ``plant_input.<axis>`` (the input of the
+open loop G, after the excitation is added), ``excitation.<axis>``, ``region`` (0 = none, 1..8)
+and ``phase`` (see ``PHASES``), with axes in ``stagehil.axes.AXES`` order. Decode with
 ``np.frombuffer(payload, "<f8").reshape(rows, len(columns))``.
 
 End-of-experiment record (``stagehil.experiment/1``), published once after every experiment
@@ -31,19 +34,29 @@ experiment stopped or failed. A client waits for this record, not for the batch 
 (which a stopped or failed experiment never sends, and a slow network may drop).
 
 Commands take and return UTF-8 JSON: the reply is ``{"ok": true, ...}`` or ``{"ok": false,
-"error": "..."}``.
+"error": "..."}`` (:func:`answer_query` answers every queryable of the product).
+
+Sessions (:func:`zenoh_config`): multicast scouting off, explicit endpoints, Zenoh's shared-memory
+transport off (with it, a slow subscriber in another process on the same host lost batches
+silently once the publisher's 16 MB pool was recycled under it), and a lease of ``LEASE_MS`` with
+``KEEP_ALIVES`` keep-alives per lease, so that a dead peer's link, and with it its liveliness
+token, is gone within ``LEASE_MS`` (Zenoh's default is 10 s).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import logging
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from stagehil.axes import AXES
 from stagehil.datafile import json_safe
 
+LEASE_MS = 2000  # a peer silent for this long is dead: its links and liveliness tokens are dropped
+KEEP_ALIVES = 4  # keep-alive messages per lease
 SIGNALS_FORMAT = "stagehil.signals/1"
 EXPERIMENT_FORMAT = "stagehil.experiment/1"
 EXPERIMENT_STATES = ("done", "stopped", "failed")
@@ -94,7 +107,8 @@ def zenoh_config(
     connect: Sequence[str] = (),
     multicast_scouting: bool = False,
 ):
-    """A ``zenoh.Config``: ``mode`` peer/client/router, explicit endpoints, multicast scouting off.
+    """A ``zenoh.Config``: ``mode`` peer/client/router, explicit endpoints, multicast scouting off,
+    shared memory off, lease ``LEASE_MS`` (see the module docstring).
 
     Without ``listen`` a router would bind every interface: callers running a router should pass
     an explicit loopback endpoint, e.g. ``tcp/127.0.0.1:7447``.
@@ -108,6 +122,9 @@ def zenoh_config(
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
+    cfg.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+    cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES))
     return cfg
 
 
@@ -121,6 +138,7 @@ class SignalBatch:
     data: np.ndarray
     dropped: int = 0  # batches the publisher dropped so far (slow subscriber)
     last: bool = False  # the final batch of the experiment
+    wall_time: float | None = None  # publisher's wall clock (Unix time, s) when it was handed over
 
     def column(self, name: str) -> np.ndarray:
         """One column by name, (rows,)."""
@@ -151,6 +169,8 @@ def encode_signals(batch: SignalBatch) -> tuple[bytes, bytes]:
         "dropped": batch.dropped,
         "last": batch.last,
     }
+    if batch.wall_time is not None:
+        meta["wall_time"] = float(batch.wall_time)
     return data.tobytes(), json.dumps(meta).encode()
 
 
@@ -179,6 +199,11 @@ def decode_signals(payload: bytes, attachment: bytes) -> SignalBatch:
     last = meta.get("last", False)
     if not isinstance(last, bool):
         raise ValueError(f"signal batch 'last' must be true or false, got {last!r}")
+    wall_time = meta.get("wall_time")
+    if wall_time is not None and not (
+        isinstance(wall_time, (int, float)) and not isinstance(wall_time, bool) and math.isfinite(wall_time)
+    ):
+        raise ValueError(f"signal batch 'wall_time' must be a number (Unix time, s), got {wall_time!r}")
     for key in ("stage", "experiment"):
         if not isinstance(meta[key], str):
             raise ValueError(f"signal batch {key!r} must be a string, got {meta[key]!r}")
@@ -194,7 +219,13 @@ def decode_signals(payload: bytes, attachment: bytes) -> SignalBatch:
     if tuple(cols) != COLUMNS:
         raise ValueError("signal batch columns differ from this version's COLUMNS")
     return SignalBatch(
-        meta["stage"], meta["seq"], meta["experiment"], raw.reshape(rows, len(cols)), dropped, last
+        meta["stage"],
+        meta["seq"],
+        meta["experiment"],
+        raw.reshape(rows, len(cols)),
+        dropped,
+        last,
+        None if wall_time is None else float(wall_time),
     )
 
 
@@ -264,3 +295,96 @@ def decode_json(payload: bytes | None, what: str = "payload") -> dict:
     if not isinstance(obj, dict):
         raise ValueError(f"{what} must be a JSON object, got {type(obj).__name__}")
     return obj
+
+
+def answer_query(query, command: str, handle: Callable[[dict], dict], logger: logging.Logger) -> None:
+    """Answer one query of a queryable with a JSON reply, whatever happens.
+
+    ``handle(request) -> reply``: the request is the query's JSON object payload (empty -> ``{}``).
+    A ValueError (or KeyError) from decoding or from ``handle`` is a refusal ``{"ok": false,
+    "error": "<command>: ..."}``; any other exception, or a reply that cannot be encoded, is an
+    ``internal error`` reply and its traceback goes to ``logger``. The query is ended at once
+    (even if replying fails because the querier went away)."""
+    try:
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        request = decode_json(payload, f"{command} request")
+        reply = handle(request)
+    except ValueError as exc:
+        reply = {"ok": False, "error": f"{command}: {exc}"}
+    except KeyError as exc:
+        reply = {"ok": False, "error": f"{command}: missing key {exc}"}
+    except Exception as exc:  # every query gets an answer: the caller must not wait in vain
+        logger.exception("%s request failed", command)
+        reply = {"ok": False, "error": f"{command}: internal error: {exc!r}"}
+    try:
+        payload = encode_json(reply)
+    except Exception as exc:
+        logger.exception("%s reply not encodable", command)
+        error = f"{command}: internal error: reply not encodable: {exc!r}"
+        payload = encode_json({"ok": False, "error": error})
+    try:
+        query.reply(query.key_expr, payload)
+    except Exception as exc:  # e.g. the querier's session is gone
+        logger.warning("%s: reply not sent: %s", command, exc)
+    finally:
+        query.drop()  # end the query now (a logged traceback may keep a reference to it)
+
+
+class ChannelReader:
+    """A subscriber with a Zenoh FIFO channel handler, read on a thread of its own: Zenoh's receive
+    path only queues the sample, and ``on_sample(sample)`` runs on the reader thread (so a slow
+    ``on_sample`` delays only this subscriber; once ``capacity`` samples wait, Zenoh holds back
+    further ones: a free-running stage then slows down, a paced one drops for this link).
+
+    ``liveliness=True`` subscribes to liveliness tokens instead (``history``: also the tokens that
+    exist already); their samples are ``SampleKind.PUT`` (appeared) or ``DELETE`` (gone)."""
+
+    def __init__(
+        self,
+        session,
+        key: str,
+        on_sample: Callable[[object], None],
+        *,
+        capacity: int = 1024,
+        liveliness: bool = False,
+        history: bool = False,
+        name: str = "",
+        logger: logging.Logger | None = None,
+    ) -> None:
+        import threading
+
+        import zenoh
+
+        self._log = logger or logging.getLogger(__name__)
+        handler = zenoh.handlers.FifoChannel(capacity)
+        if liveliness:
+            self._sub = session.liveliness().declare_subscriber(key, handler, history=history)
+        else:
+            self._sub = session.declare_subscriber(key, handler)
+        self._rx = self._sub.handler  # read here, so that undeclare is not blocked by recv()
+        self._on_sample = on_sample
+        self._closed = False
+        self._thread = threading.Thread(target=self._read, name=name or f"read {key}", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                sample = self._rx.recv()
+            except Exception:  # the channel is closed: the subscriber was undeclared
+                return
+            try:
+                self._on_sample(sample)
+            except Exception:
+                self._log.exception("handling a sample on %s failed", self._sub.key_expr)
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Undeclare; the reader thread ends once the queued samples are handled (up to ``timeout``)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._sub.undeclare()
+        except Exception as exc:  # the session may be closed already
+            self._log.debug("undeclare: %r", exc)
+        self._thread.join(timeout)

@@ -152,7 +152,7 @@ def test_paced_publisher_drops_and_counts_while_the_network_is_stuck():
     consume, submit still returns; what does not fit the queue is dropped and counted, and the
     sequence numbers show the gap."""
     import zenoh
-    from stagehil.stage.service import SignalPublisher
+    from stagehil.stage.publisher import SignalPublisher
 
     n = 2000
     with zenoh.open(bus.zenoh_config("peer")) as session:
@@ -188,7 +188,7 @@ def test_free_running_publisher_waits_and_loses_nothing():
     """block=True (free-running stage): submit waits while the subscriber is stuck (backpressure),
     nothing is dropped, and the end record arrives after every batch."""
     import zenoh
-    from stagehil.stage.service import SignalPublisher
+    from stagehil.stage.publisher import SignalPublisher
 
     n = 1000
     with zenoh.open(bus.zenoh_config("peer")) as session:
@@ -227,7 +227,7 @@ def test_closing_a_stuck_publisher_is_quiet_and_prompt(caplog):
     """close() with a full queue and the thread stuck in the network: it gives up after its
     timeout, counts what was not delivered, and logs no traceback."""
     import zenoh
-    from stagehil.stage.service import SignalPublisher
+    from stagehil.stage.publisher import SignalPublisher
 
     with zenoh.open(bus.zenoh_config("peer")) as session:
         sub = _StuckSubscriber(session, "stuck")
@@ -282,7 +282,9 @@ class _FakeStage:
         def handle(query) -> None:
             request = bus.decode_json(query.payload.to_bytes() if query.payload is not None else None)
             self.requests.append(request)
-            answer = {"ok": True, "rate_hz": 5000.0}
+            names = [r["experiment"] for r in self.requests if "experiment" in r]
+            history = [{"id": n, "state": "running"} for n in names]
+            answer = {"ok": True, "rate_hz": 5000.0, "history": history}
             if command == "scan":
                 answer = {"ok": True, "experiment": request["experiment"], "samples": 100}
             query.reply(query.key_expr, bus.encode_json(answer))
@@ -306,9 +308,9 @@ def test_client_gives_up_when_the_stage_disappears_and_forgets_the_experiment():
         try:
             threading.Timer(1.0, lambda: (stage.token.undeclare(), setattr(stage, "token", None))).start()
             t0 = time.monotonic()
-            with pytest.raises(StageError, match="stage ghost disappeared during scan-[0-9a-f]{12}"):
+            with pytest.raises(StageError, match="stage ghost is gone during scan-[0-9a-f]{12}"):
                 client.run("scan", {}, timeout_s=60)
-            assert time.monotonic() - t0 < 30  # the stall check, not the overall timeout
+            assert time.monotonic() - t0 < 30  # the token, not the overall timeout
             assert client._pending == {}  # nothing kept
             assert stage.requests[0]["experiment"].startswith("scan-")
         finally:

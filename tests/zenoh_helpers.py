@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
 import zenoh
 from stagehil import bus
 
@@ -118,10 +119,14 @@ def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout
 
 
 class BatchCollector:
-    """Subscribes to a stage's signals and end-of-experiment records and keeps them all (one
-    subscriber for both keys, so records are handled in order after the batches before them).
+    """Subscribes to a stage's signals and end-of-experiment records and keeps them all, the way
+    the README's example subscriber does: a FIFO channel handler read on a thread of its own
+    (``bus.ChannelReader``; one subscriber for both keys, so records are handled in order after
+    the batches before them), and the stage's liveliness token followed (``lost``: how often it
+    disappeared, i.e. this subscriber was told it lost the link).
 
-    ``on_batch``: called (outside the lock) before a batch is stored, e.g. to be a slow subscriber.
+    ``on_batch``: called on the reader thread before a batch is stored, e.g. to be a slow
+    subscriber. ``received``: the wall-clock time (Unix s) each stored batch arrived.
     """
 
     def __init__(
@@ -131,27 +136,46 @@ class BatchCollector:
         on_batch: Callable[[bus.SignalBatch], None] | None = None,
     ) -> None:
         self.batches: list[bus.SignalBatch] = []
+        self.received: list[float] = []
         self.records: list[dict] = []
+        self.lost = 0
         self._on_batch = on_batch
         self._signals = bus.signals_key(stage_id)
         self._experiments = bus.experiments_key(stage_id)
         self._cond = threading.Condition()
-        self._sub = session.declare_subscriber(f"{bus.stage_key(stage_id)}/*", self._on_sample)
+        self._reader = bus.ChannelReader(session, f"{bus.stage_key(stage_id)}/*", self._on_sample)
+        self._token = bus.ChannelReader(
+            session, bus.stage_key(stage_id), self._on_token, liveliness=True, history=True
+        )
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            with self._cond:
+                self.lost += 1
+                self._cond.notify_all()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         if key == self._signals:
+            arrived = time.time()
             batch = bus.decode_signals(sample.payload.to_bytes(), sample.attachment.to_bytes())
             if self._on_batch is not None:
                 self._on_batch(batch)
             with self._cond:
                 self.batches.append(batch)
+                self.received.append(arrived)
                 self._cond.notify_all()
         elif key == self._experiments:
             record = bus.decode_experiment_record(sample.payload.to_bytes())
             with self._cond:
                 self.records.append(record)
                 self._cond.notify_all()
+
+    def latencies(self, experiment: str) -> np.ndarray:
+        """Arrival minus the publisher's ``wall_time`` of each batch of ``experiment`` (s)."""
+        with self._cond:
+            pairs = zip(self.batches, self.received, strict=True)
+            return np.array([r - b.wall_time for b, r in pairs if b.experiment == experiment])
 
     def wait_record(self, experiment: str, timeout: float) -> dict:
         """Block until the end-of-experiment record of ``experiment`` arrived; return it."""
@@ -185,4 +209,5 @@ class BatchCollector:
             return [b for b in self.batches if b.experiment == experiment]
 
     def close(self) -> None:
-        self._sub.undeclare()
+        self._reader.close()
+        self._token.close()

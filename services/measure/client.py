@@ -2,9 +2,11 @@
 
 An experiment ends with the stage's end-of-experiment record (``stagehil/stage/<id>/experiments``),
 which always follows the experiment's batches: the client waits for it (not for the batch flagged
-``last``, which a stopped or failed experiment never sends). A stopped or failed experiment raises
-:class:`StageError` with the stage's reason; so does a stage whose liveliness token disappears
-while the client waits.
+``last``, which a stopped or failed experiment never sends), and when batches stop or its link to
+the stage came back it asks the stage's ``status``, whose history has the record too. A stopped or
+failed experiment raises :class:`StageError` with the stage's reason; so does a stage whose
+liveliness token disappears while the client waits (within the bus lease). Samples are read from
+Zenoh FIFO channels on reader threads (``bus.ChannelReader``), never in Zenoh's receive path.
 
 Lost data is detected, never papered over: the batches of an experiment must have consecutive
 sequence numbers and add up to the sample count the stage announced, or the experiment's data
@@ -99,23 +101,65 @@ class _Pending:
 class StageClient:
     """Commands and signal collection for stage ``stage_id`` on an open Zenoh session.
 
-    ``stall_s``: while an experiment runs, after this long without a batch or a record the client
-    checks the stage's liveliness token and gives up if it is gone.
+    Waiting for an experiment never depends on one message: the client follows the stage's
+    liveliness token and, when batches stop for ``stall_s``, or after its link to the stage came
+    back, asks the stage's ``status`` (whose history holds every ended experiment's end record).
+    A token that disappears means the stage is gone (within the bus lease, ``bus.LEASE_MS``),
+    unless this process itself was just stopped or starved (its clock jumped): then the links
+    get ``reconnect_s`` to come back first.
     """
 
-    def __init__(self, session, stage_id: str, query_timeout_s: float = 20.0, stall_s: float = 30.0) -> None:
+    def __init__(
+        self,
+        session,
+        stage_id: str,
+        query_timeout_s: float = 20.0,
+        stall_s: float = 2.0,
+        reconnect_s: float = 8.0,
+    ) -> None:
         self.session = session
         self.stage_id = stage_id
         self.query_timeout_s = query_timeout_s
         self.stall_s = stall_s
+        self.reconnect_s = reconnect_s
         self.undecodable = 0  # messages on the signals/experiments keys that could not be decoded
         self._pending: dict[str, _Pending] = {}
         self._cond = threading.Condition()
+        self._token: bool | None = None  # the stage's liveliness token: seen, gone, unknown
+        self._appearances = 0  # how often the token appeared (a new link to the stage)
         self._signals_key = bus.signals_key(stage_id)
         self._experiments_key = bus.experiments_key(stage_id)
-        # one subscriber for both keys: one callback thread, so a record is handled after the
+        # one subscriber for both keys: one reader thread, so a record is handled after the
         # batches that were published before it
-        self._sub = session.declare_subscriber(f"{bus.stage_key(stage_id)}/*", self._on_sample)
+        self._sub = bus.ChannelReader(
+            session, f"{bus.stage_key(stage_id)}/*", self._on_sample, name=f"client-{stage_id}"
+        )
+        self._live = bus.ChannelReader(
+            session,
+            bus.stage_key(stage_id),
+            self._on_token,
+            liveliness=True,
+            history=True,
+            capacity=64,
+            name=f"client-{stage_id}-token",
+        )
+
+    def _on_token(self, sample) -> None:
+        import zenoh
+
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._token = True
+                self._appearances += 1
+            else:
+                self._token = False
+            self._cond.notify_all()
+
+    @property
+    def stage_alive(self) -> bool | None:
+        """Whether the stage's liveliness token is seen now (None: not known yet)."""
+        with self._cond:
+            return self._token
 
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
@@ -132,7 +176,7 @@ class StageClient:
                 name = record["experiment"]
         except ValueError:
             with self._cond:
-                self.undecodable += 1  # counted and reported, rather than kill the subscriber thread
+                self.undecodable += 1  # counted and reported, rather than kill the reader thread
             return
         with self._cond:
             pending = self._pending.get(name)
@@ -162,12 +206,11 @@ class StageClient:
             f"(no token {bus.stage_key(self.stage_id)})"
         )
 
-    def command(self, name: str, payload: dict | None = None) -> dict:
+    def command(self, name: str, payload: dict | None = None, timeout_s: float | None = None) -> dict:
         """Send ``cmd/<name>`` and return the reply; raise StageError on refusal or silence."""
         key = bus.stage_cmd_key(self.stage_id, name)
-        replies = list(
-            self.session.get(key, payload=bus.encode_json(payload or {}), timeout=self.query_timeout_s)
-        )
+        timeout = self.query_timeout_s if timeout_s is None else timeout_s
+        replies = list(self.session.get(key, payload=bus.encode_json(payload or {}), timeout=timeout))
         for reply in replies:
             if reply.ok is not None:
                 answer = bus.decode_json(reply.ok.payload.to_bytes(), f"reply of {key}")
@@ -175,7 +218,7 @@ class StageClient:
                     raise StageError(f"stage {self.stage_id} refused {name}: {answer.get('error')}")
                 return answer
         raise StageError(
-            f"stage {self.stage_id} did not answer {key} within {self.query_timeout_s} s "
+            f"stage {self.stage_id} did not answer {key} within {timeout} s "
             f"(is it running, and is this session connected to it?)"
         )
 
@@ -184,7 +227,7 @@ class StageClient:
 
         Without ``payload["experiment"]`` the experiment is named ``<command>-<uuid>``. Raises
         StageError if the stage refuses, the experiment stops or fails, the stage disappears, the
-        data is incomplete, or no end record arrives within ``timeout_s``."""
+        data is incomplete, or the experiment has not ended within ``timeout_s``."""
         name = payload.get("experiment") or experiment_name(command)
         if not isinstance(name, str):
             raise StageError(f"experiment name must be a string, got {name!r}")
@@ -220,45 +263,78 @@ class StageClient:
         data = _complete(batches, expected, name, undecodable=bad)
         return ExperimentData(self.stage_id, name, data, rate_hz, record)
 
+    def _ended_per_status(self, name: str) -> tuple[bool, dict | None]:
+        """Ask the stage (status, its history) about ``name``: ``(answered, end record or None)``.
+        Raises StageError if the stage answers but does not know the experiment. Call unlocked."""
+        try:
+            status = self.command("status", timeout_s=min(2.0, self.query_timeout_s))
+        except StageError:
+            return False, None
+        for entry in status.get("history") or []:
+            if isinstance(entry, dict) and entry.get("id") == name:
+                record = entry.get("record")
+                return True, record if isinstance(record, dict) else None
+        raise StageError(
+            f"stage {self.stage_id} does not know experiment {name} any more (was it restarted?)"
+        )
+
     def _wait(self, name: str, expected: int, timeout_s: float, bad0: int) -> _Pending:
-        """Wait for the end record of ``name`` (and, briefly, for batches published before it)."""
+        """Wait for the end of ``name``: its end record, from the bus or, if that was lost, from the
+        stage's status; then, briefly, for batches still in flight."""
+        tick = 0.25
         deadline = time.monotonic() + timeout_s
+        grace_until = 0.0  # while this process catches up after a pause, a missing token is not fatal
+        last_tick = time.monotonic()
+
+        def failure(what: str) -> StageError:
+            got = sum(b.data.shape[0] for b in pending.batches)
+            return StageError(
+                f"{what} ({got} of {expected} samples received)" + _undecodable_note(self.undecodable - bad0)
+            )
+
         with self._cond:
             pending = self._pending[name]
             pending.activity = time.monotonic()
+            appearances = self._appearances
             while pending.record is None:
                 now = time.monotonic()
+                if now - last_tick > 4 * tick + 1.0:  # this process was stopped or starved
+                    grace_until = now + self.reconnect_s
+                last_tick = now
                 if now >= deadline:
-                    got = sum(b.data.shape[0] for b in pending.batches)
-                    raise StageError(
-                        f"experiment {name} on stage {self.stage_id}: no end-of-experiment record "
-                        f"within {timeout_s} s ({got} of {expected} samples received)"
-                        + _undecodable_note(self.undecodable - bad0)
+                    raise failure(
+                        f"experiment {name} on stage {self.stage_id}: not ended within {timeout_s} s"
                     )
-                if now - pending.activity >= self.stall_s:
-                    self._cond.release()  # the subscriber must keep running while we ask
+                if self._token is False and now >= grace_until:
+                    raise failure(
+                        f"stage {self.stage_id} is gone during {name} (its liveliness token disappeared: "
+                        f"the stage stopped, or the link to it was lost for more than {bus.LEASE_MS} ms)"
+                    )
+                reconnected = self._appearances != appearances
+                if reconnected or now - pending.activity >= self.stall_s:
+                    appearances = self._appearances
+                    self._cond.release()  # the readers must keep running while we ask
                     try:
-                        alive = self.alive(min(2.0, max(0.1, deadline - now)))
+                        answered, record = self._ended_per_status(name)
                     finally:
                         self._cond.acquire()
-                    if not alive and pending.record is None:
-                        got = sum(b.data.shape[0] for b in pending.batches)
-                        raise StageError(
-                            f"stage {self.stage_id} disappeared during {name} (no liveliness token; "
-                            f"{got} of {expected} samples received)"
-                            + _undecodable_note(self.undecodable - bad0)
-                        )
                     pending.activity = time.monotonic()
+                    if answered and record is not None and pending.record is None:
+                        pending.record = record  # the record on the bus was lost (or is still on its way)
+                        break
                     continue
-                self._cond.wait(min(deadline - now, self.stall_s - (now - pending.activity), 1.0))
-            # the record follows the batches on the bus; allow a moment for any still in flight
-            grace = time.monotonic() + 1.0
-            while len(pending.batches) < pending.record["batches"] and time.monotonic() < grace:
-                self._cond.wait(max(0.0, grace - time.monotonic()))
+                self._cond.wait(tick)
+            # the record follows the batches on the bus: wait for the rest while batches still arrive
+            while len(pending.batches) < pending.record["batches"]:
+                now = time.monotonic()
+                if now >= deadline or now - pending.activity >= self.stall_s:
+                    break
+                self._cond.wait(tick)
         return pending
 
     def close(self) -> None:
-        self._sub.undeclare()
+        self._sub.close()
+        self._live.close()
 
 
 def _undecodable_note(n: int) -> str:

@@ -128,26 +128,11 @@ class MeasureService:
         self.client.close()
 
     def _handler(self, command: str):
+        def answer(request: dict) -> dict:
+            return self._status() if command == "status" else self._submit(command, request)
+
         def handle(query) -> None:
-            try:
-                request = bus.decode_json(
-                    query.payload.to_bytes() if query.payload is not None else None, f"{command} request"
-                )
-                reply = self._status() if command == "status" else self._submit(command, request)
-            except ValueError as exc:
-                reply = {"ok": False, "error": f"{command}: {exc}"}
-            except Exception as exc:  # every query gets an answer: the caller must not wait in vain
-                log.exception("%s request failed", command)
-                reply = {"ok": False, "error": f"{command}: internal error: {exc!r}"}
-            try:
-                payload = bus.encode_json(reply)
-            except Exception as exc:
-                log.exception("%s reply not encodable", command)
-                payload = bus.encode_json({"ok": False, "error": f"{command}: internal error: {exc!r}"})
-            try:
-                query.reply(query.key_expr, payload)
-            finally:
-                query.drop()  # end the query now (a logged traceback may keep a reference to it)
+            bus.answer_query(query, command, answer, log)
 
         return handle
 

@@ -175,6 +175,11 @@ class StageLoop:
     # --- state -----------------------------------------------------------------------------------
 
     @property
+    def failure(self) -> str | None:
+        """Why the loop cannot run any more (an FMI call failed), or None."""
+        return self._failed
+
+    @property
     def t(self) -> float:
         """Stage time (s): samples executed so far times the sample interval."""
         return self._k * self.h

@@ -1,9 +1,9 @@
 """The stage service: the HIL loop (``StageLoop``) behind Zenoh.
 
-- publishes signal batches on ``stagehil/stage/<id>/signals`` (``stagehil.bus`` encoding) from a
-  bounded queue on its own thread. Free-running, a full queue (a slow subscriber) makes the loop
-  wait: the simulation slows to the network's pace and nothing is lost. Paced (real time), the
-  loop never waits for the network: the batch is dropped and counted, and ``seq`` shows the gap;
+- publishes signal batches on ``stagehil/stage/<id>/signals`` (``stagehil.bus`` encoding) through
+  ``stagehil.stage.publisher.SignalPublisher``. Free-running, a slow subscriber makes the loop
+  wait: the simulation slows to its pace and nothing is lost. Paced (real time), the loop never
+  waits for the network: a slow subscriber's link drops its own batches (``seq`` shows the gap);
 - after every experiment (done, stopped or failed) publishes one end-of-experiment record on
   ``stagehil/stage/<id>/experiments``, through the same FIFO after the experiment's batches,
   never dropped;
@@ -33,6 +33,7 @@ from stagehil.discrete import discretize
 from stagehil.filters import FilterBank
 from stagehil.measure.excitation import MultisineSpec
 from stagehil.stage.model import closed_loop_matrix
+from stagehil.stage.publisher import SignalPublisher
 from stagehil.stage.runner import FmuError, LoopBatch, RunStats, StageLoop, filter_state_space
 from stagehil.stage.trajectory import Plan, disturbance_period_s, hold_plan, synchronized_scan_plan
 
@@ -42,21 +43,6 @@ DESIGN_FORMAT = "stagehil.design/1"
 MAX_EXPERIMENT_S = 600.0  # default cap of one experiment's stage time (s)
 MAX_EXCITATION = 1e-2  # default cap of a multisine's peak per axis (m or rad, error units)
 MAX_NAME_LENGTH = 200
-
-
-def batch_matrix(batch: LoopBatch) -> np.ndarray:
-    """A loop batch as the (rows, len(bus.COLUMNS)) matrix of the signals encoding."""
-    return np.column_stack(
-        [
-            batch.t,
-            batch.reference,
-            batch.error,
-            batch.plant_input,
-            batch.excitation,
-            batch.region,
-            batch.phase,
-        ]
-    )
 
 
 def closed_loop_radius(loop: StageLoop, bank: FilterBank) -> float:
@@ -70,133 +56,6 @@ def closed_loop_radius(loop: StageLoop, bank: FilterBank) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
-class SignalPublisher:
-    """Publishes signal batches and end-of-experiment records from one bounded FIFO, on a thread
-    of its own (so batches and records leave in the order they were queued).
-
-    ``block``: what :meth:`submit` does when the queue is full: wait for room (free-running stage:
-    backpressure slows the simulation, nothing is lost) or drop and count the batch (paced stage:
-    the loop keeps real time; ``seq`` shows the gap). :meth:`finish` always waits: a record is
-    never dropped. Waiting gives up only after :meth:`abort` (shutdown with a stuck network).
-    """
-
-    def __init__(self, session, stage_id: str, *, block: bool, maxsize: int = 500) -> None:
-        import zenoh
-
-        self.stage_id = stage_id
-        self.block = bool(block)
-        cc = zenoh.CongestionControl.BLOCK
-        self._pub = session.declare_publisher(bus.signals_key(stage_id), congestion_control=cc)
-        self._records = session.declare_publisher(bus.experiments_key(stage_id), congestion_control=cc)
-        self._queue: queue.Queue = queue.Queue(maxsize=maxsize)
-        self._seq = itertools.count()
-        self._closing = threading.Event()  # no more messages accepted; the thread ends when idle
-        self._stop = threading.Event()  # the thread ends before its next message
-        self._abort = threading.Event()  # waiting submit/finish calls give up
-        self.dropped = 0  # batches dropped by submit (full queue in paced mode, or at shutdown)
-        self.published = 0  # batches handed to Zenoh
-        self.records = 0  # end-of-experiment records handed to Zenoh
-        self.failed = 0  # puts that raised while the publisher was open
-        self.discarded = 0  # messages still queued when close gave up
-        self._thread = threading.Thread(target=self._run, name=f"publish-{stage_id}", daemon=True)
-        self._thread.start()
-
-    def submit(self, experiment: str, batch: LoopBatch, last: bool) -> bool:
-        """Queue one batch (sequence numbers count every batch, dropped ones included); False if
-        it was dropped."""
-        message = bus.SignalBatch(
-            self.stage_id, next(self._seq), experiment, batch_matrix(batch), self.dropped, last
-        )
-        if self.block:
-            queued = self._put(("batch", message))
-        else:
-            queued = False
-            if not self._closing.is_set():
-                try:
-                    self._queue.put_nowait(("batch", message))
-                    queued = True
-                except queue.Full:
-                    pass
-        if not queued:
-            self.dropped += 1
-        return queued
-
-    def finish(self, record: dict) -> bool:
-        """Queue an end-of-experiment record behind the batches already queued, waiting for room
-        (never dropped, unless the publisher is closed or aborted: then False)."""
-        queued = self._put(("record", record))
-        if not queued:
-            log.warning(
-                "stage %s: end record of %s not published (shutting down)",
-                self.stage_id,
-                record.get("experiment"),
-            )
-        return queued
-
-    def abort(self) -> None:
-        """Make waiting :meth:`submit` / :meth:`finish` calls give up (shutdown, stuck network)."""
-        self._abort.set()
-
-    def _put(self, item: tuple) -> bool:
-        """Queue ``item``, waiting for room; False if the publisher is closed, or if it is aborted
-        and there is still no room."""
-        while not self._closing.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                if self._abort.is_set():
-                    break
-        return False
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                kind, message = self._queue.get(timeout=0.05)
-            except queue.Empty:
-                if self._closing.is_set():
-                    return
-                continue
-            try:
-                if kind == "batch":
-                    payload, attachment = bus.encode_signals(message)
-                    self._pub.put(payload, attachment=attachment)
-                    self.published += 1
-                else:
-                    self._records.put(bus.encode_json(message))
-                    self.records += 1
-            except Exception:
-                if self._closing.is_set():  # closed on purpose, e.g. the session is going away
-                    self.discarded += 1
-                else:
-                    self.failed += 1
-                    log.exception("stage %s: publishing %s failed", self.stage_id, kind)
-
-    def close(self, timeout: float = 2.0) -> None:
-        """Deliver what is queued (up to ``timeout`` s), then stop the thread and undeclare. Idempotent;
-        later ``submit``/``finish`` calls drop."""
-        if self._closing.is_set() and not self._thread.is_alive():
-            return
-        self._closing.set()
-        self._thread.join(timeout)
-        if self._thread.is_alive():  # the network does not take more: give up what is left
-            self._stop.set()
-            self._abort.set()
-            self._thread.join(0.5)
-        left = self._queue.qsize()
-        if left:
-            self.discarded += left
-            log.warning("stage %s: %d message(s) not published at shutdown", self.stage_id, left)
-        if self._thread.is_alive():  # stuck in a put: the session's close will undeclare
-            log.warning("stage %s: publisher thread still blocked in the network at shutdown", self.stage_id)
-            return
-        for pub in (self._pub, self._records):
-            try:
-                pub.undeclare()
-            except Exception as exc:  # the session may already be closed
-                log.debug("undeclare at shutdown: %r", exc)
-
-
 @dataclass(eq=False)
 class Experiment:
     id: str
@@ -207,6 +66,7 @@ class Experiment:
     stats: RunStats | None = None
     error: str | None = None
     filter: dict | None = None  # the filter bank installed while it ran
+    record: dict | None = None  # its end-of-experiment record, once it ended
     samples: int = field(init=False)
     rate_hz: float = field(init=False)
     end_position: np.ndarray = field(init=False, repr=False)
@@ -239,6 +99,8 @@ class Experiment:
             )
         if self.error:
             out["error"] = self.error
+        if self.record is not None:
+            out["record"] = self.record
         return out
 
 
@@ -323,27 +185,17 @@ class StageService:
     # --- commands --------------------------------------------------------------------------
 
     def _handler(self, command: str):
+        method = getattr(self, f"cmd_{command}")
+
         def handle(query) -> None:
-            try:
-                request = bus.decode_json(
-                    query.payload.to_bytes() if query.payload is not None else None, f"{command} request"
-                )
-                reply = getattr(self, f"cmd_{command}")(request)
-            except ValueError as exc:
-                reply = {"ok": False, "error": f"{command}: {exc}"}
-            except KeyError as exc:
-                reply = {"ok": False, "error": f"{command}: missing key {exc}"}
-            except Exception as exc:  # keep the service alive, tell the caller what happened
-                log.exception("command %s failed", command)
-                reply = {"ok": False, "error": f"{command}: internal error: {type(exc).__name__}: {exc}"}
-            query.reply(query.key_expr, bus.encode_json(reply))
+            bus.answer_query(query, command, method, log)
 
         return handle
 
     def failure(self) -> str | None:
         """Why the stage cannot run experiments any more (the FMU failed), or None."""
         # StageLoop keeps its own failure (it refuses to run after an FMI error)
-        return self._failure or getattr(self.loop, "_failed", None)
+        return self._failure or self.loop.failure
 
     def cmd_scan(self, request: dict) -> dict:
         """Queue the 8-region scan, its regions started on the floor vibration's period (so every
@@ -563,25 +415,25 @@ class StageService:
             self._end(exp, state, error, counts)
 
     def _end(self, exp: Experiment, state: str, error: str | None, counts: dict) -> None:
-        """Mark the experiment ended (so it no longer counts as busy), then queue its end record."""
+        """Mark the experiment ended (so it no longer counts as busy, and ``status`` shows its end
+        record), then queue the record behind its batches."""
+        record = bus.experiment_record(
+            self.stage_id,
+            exp.id,
+            state,
+            error=error,
+            samples=counts["samples"],
+            batches=counts["batches"],
+            filter=exp.filter,
+        )
         with self._lock:
-            exp.state, exp.error = state, error
+            exp.state, exp.error, exp.record = state, error, record
             if exp in self._active:
                 self._active.remove(exp)
             if self._current is exp:
                 self._current = None
             exp.plan = None  # the history keeps summaries, not plans
-        self.publisher.finish(
-            bus.experiment_record(
-                self.stage_id,
-                exp.id,
-                state,
-                error=error,
-                samples=counts["samples"],
-                batches=counts["batches"],
-                filter=exp.filter,
-            )
-        )
+        self.publisher.finish(record)
 
     def _run(self, exp: Experiment, counts: dict) -> RunStats:
         """Run one experiment, publishing every batch; the final batch is flagged ``last``."""
