@@ -28,7 +28,7 @@ def config(connect: list[str]) -> zenoh.Config:
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    cfg.insert_json5("transport/link/tx/lease", "2000")  # notice a dead stage within 2 s
+    cfg.insert_json5("transport/link/tx/lease", "2000")  # the stage notices within 2 s if we die
     return cfg
 
 

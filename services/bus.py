@@ -38,9 +38,9 @@ Commands take and return UTF-8 JSON: the reply is ``{"ok": true, ...}`` or ``{"o
 
 Sessions (:func:`zenoh_config`): multicast scouting off, explicit endpoints, Zenoh's shared-memory
 transport off (with it, a slow subscriber in another process on the same host lost batches
-silently once the publisher's 16 MB pool was recycled under it), and a lease of ``LEASE_MS`` with
-``KEEP_ALIVES`` keep-alives per lease, so that a dead peer's link, and with it its liveliness
-token, is gone within ``LEASE_MS`` (Zenoh's default is 10 s).
+silently once the publisher's 16 MB pool ran out), and a lease of ``LEASE_MS`` with
+``KEEP_ALIVES`` keep-alives per lease: the other peers drop a session's links, and with them its
+liveliness tokens, once the lease *it announced* passed in silence (Zenoh's default is 10 s).
 """
 
 from __future__ import annotations
