@@ -388,3 +388,89 @@ class ChannelReader:
         except Exception as exc:  # the session may be closed already
             self._log.debug("undeclare: %r", exc)
         self._thread.join(timeout)
+
+
+class DuplicateIdError(RuntimeError):
+    """Another service with the same id is alive on the bus."""
+
+
+def _locator(endpoint: str) -> str:
+    """The locator part of an endpoint (without ``?metadata`` and ``#config``)."""
+    return endpoint.split("#", 1)[0].split("?", 1)[0]
+
+
+def _probe(endpoint: str) -> str | None:
+    """Why a TCP endpoint refuses a plain connection (None: it accepts one, or it is not TCP)."""
+    import socket
+
+    locator = _locator(endpoint)
+    if not locator.startswith("tcp/"):
+        return None
+    host, _, port = locator[4:].rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+            return None
+    except (OSError, ValueError) as exc:
+        return getattr(exc, "strerror", None) or str(exc)
+
+
+def unreachable_endpoints(session, connect: Sequence[str], wait_s: float = 3.0) -> dict[str, str]:
+    """The ``connect`` endpoints through which no link was established within ``wait_s`` s, each
+    with the reason (e.g. ``Connection refused``). Zenoh keeps retrying them in the background."""
+    import time
+
+    deadline = time.monotonic() + wait_s
+    while True:
+        linked = {str(link.dst) for link in session.info.links()}
+        missing = [e for e in connect if _locator(e) not in linked]
+        if not missing or time.monotonic() >= deadline:
+            break
+        time.sleep(0.1)
+    out = {}
+    for endpoint in missing:
+        reason = _probe(endpoint)
+        if reason is not None or not _locator(endpoint).startswith("tcp/"):
+            out[endpoint] = reason or f"no link established within {wait_s:g} s"
+    return out
+
+
+def reachability_warnings(
+    session, what: str, listen: Sequence[str], connect: Sequence[str], wait_s: float = 3.0
+) -> list[str]:
+    """Warnings for a service that others may not reach: no endpoint at all, or ``connect``
+    endpoints that cannot be reached (``what`` names the service in the messages)."""
+    if not listen and not connect:
+        return [
+            f"{what}: no listen and no connect endpoint: no other process can reach it "
+            "(multicast scouting is off); pass --listen tcp/127.0.0.1:PORT or --connect ENDPOINT"
+        ]
+    return [
+        f"{what}: cannot reach connect endpoint {e}: {reason} (Zenoh keeps retrying)"
+        for e, reason in unreachable_endpoints(session, connect, wait_s).items()
+    ]
+
+
+def refuse_duplicate(session, token_key: str, status_key: str, what: str, attempts: int = 3) -> None:
+    """Raise :class:`DuplicateIdError` if the liveliness token ``token_key`` is alive on the bus,
+    naming where its owner runs (host, pid, endpoints, from its ``status_key`` queryable)."""
+    import time
+
+    for attempt in range(attempts):  # tokens of peers just connected to may still be on their way
+        if any(r.ok is not None for r in session.liveliness().get(token_key, timeout=1.0)):
+            break
+        if attempt + 1 < attempts:
+            time.sleep(0.3)
+    else:
+        return
+    where = "where it runs is unknown: its status did not answer"
+    for reply in session.get(status_key, timeout=2.0):
+        if reply.ok is None:
+            continue
+        try:
+            status = decode_json(reply.ok.payload.to_bytes(), "status reply")
+        except ValueError:
+            continue
+        endpoints = ", ".join(status.get("listen") or []) or "no explicit endpoint"
+        where = f"host {status.get('host')}, pid {status.get('pid')}, listening on {endpoints}"
+        break
+    raise DuplicateIdError(f"{what} is already running on the bus ({where}); stop it or choose another id")

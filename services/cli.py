@@ -94,8 +94,10 @@ def _bad_stage_id(command: str, stage_id: str) -> int | None:
 
 
 def _cmd_stage_run(args: argparse.Namespace) -> int:
-    """``stagehil stage run``: 0 after SIGINT/SIGTERM, 2 bad input (id, endpoint, parameters), 1 failed."""
+    """``stagehil stage run``: 0 after SIGINT/SIGTERM, 2 bad input (id, endpoint, parameters) or the
+    id is alive on the bus already, 1 failed."""
     import zenoh
+    from stagehil import bus
     from stagehil.stage.service import serve
 
     cmd = "stage run"
@@ -122,7 +124,7 @@ def _cmd_stage_run(args: argparse.Namespace) -> int:
         )
     except zenoh.ZError as exc:  # e.g. the listen port is taken
         return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 2)
-    except ValueError as exc:
+    except (ValueError, bus.DuplicateIdError) as exc:
         return _error(cmd, exc, 2)
     except OSError as exc:
         return _error(cmd, exc, 1)
@@ -136,10 +138,10 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     import json
 
     import zenoh
+    from stagehil import bus
     from stagehil.datafile import unwritable_reason
-    from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
+    from stagehil.measure.campaign import measure_dataset
     from stagehil.measure.client import StageClient, StageError
-    from stagehil.measure.excitation import default_frd_experiments
     from stagehil.measure.service import check_design
 
     cmd = f"measure {args.measure_command}"
@@ -169,34 +171,37 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     except zenoh.ZError as exc:
         return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 2)
     with session:
+        unreachable = bus.unreachable_endpoints(session, args.connect)
+        if unreachable and len(unreachable) == len(args.connect) and not args.listen:
+            reasons = "; ".join(f"{e}: {r}" for e, r in unreachable.items())
+            return _error(cmd, f"cannot reach the connect endpoint(s) ({reasons})", 1)
+        for endpoint, reason in unreachable.items():
+            print(f"stagehil {cmd}: warning: cannot reach {endpoint}: {reason}", file=sys.stderr)
         client = StageClient(session, args.stage)
         try:
             client.wait_alive(args.wait)
-            if args.measure_command == "frd":
-                result = measure_frd(client, default_frd_experiments(), args.timeout)
-                obj, sidecar = result.estimate.frd, result.sidecar(args.stage)
-            else:
-                result = measure_spectra(client, design, args.timeout)
-                obj, sidecar = result.spectra, result.sidecar(args.stage)
+            path, result = measure_dataset(
+                client, args.measure_command, out.parent, out.stem, design, args.timeout
+            )
         except StageError as exc:
             return _error(cmd, exc, 1)
         except ValueError as exc:  # the estimation refused the data (ill-conditioned, a gap, ...)
             return _error(cmd, f"the measured data could not be evaluated: {exc}", 1)
+        except OSError as exc:
+            return _error(cmd, f"--out {out}: could not write the dataset: {exc}", 1)
         except zenoh.ZError as exc:
             return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 1)
         finally:
             client.close()
-    try:
-        path = write_dataset(out.parent, out.stem, obj, sidecar)
-    except OSError as exc:
-        return _error(cmd, f"--out {out}: could not write the dataset: {exc}", 1)
     print(f"{args.measure_command}: {result.stage_s:.1f} s stage time, {result.wall_s:.1f} s wall -> {path}")
     return 0
 
 
 def _cmd_measure_serve(args: argparse.Namespace) -> int:
-    """``stagehil measure serve``: 0 after SIGINT/SIGTERM, 2 bad input (stage id, --data, endpoint)."""
+    """``stagehil measure serve``: 0 after SIGINT/SIGTERM, 2 bad input (stage id, --data, endpoint)
+    or a measurement service of this stage is alive on the bus already."""
     import zenoh
+    from stagehil import bus
     from stagehil.datafile import unwritable_reason
     from stagehil.measure.service import serve
 
@@ -224,7 +229,7 @@ def _cmd_measure_serve(args: argparse.Namespace) -> int:
         )
     except zenoh.ZError as exc:
         return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 2)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, bus.DuplicateIdError) as exc:
         return _error(cmd, exc, 2)
     return 0
 

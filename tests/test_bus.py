@@ -181,7 +181,8 @@ def test_paced_publisher_drops_and_counts_while_the_network_is_stuck():
     assert seqs == sorted(seqs) and seqs[0] == 0
     gaps = int(np.sum(np.diff(seqs) - 1)) + (n - 1 - seqs[-1])  # inner gaps + the missing tail
     assert gaps == pub.dropped  # every drop is visible in seq
-    assert sub.batches[-1].dropped > 0
+    # each batch says how many were dropped before it (here: every gap before its seq)
+    assert [b.dropped for b in sub.batches] == [b.seq - i for i, b in enumerate(sub.batches)]
 
 
 def test_free_running_publisher_waits_and_loses_nothing():

@@ -343,7 +343,7 @@ def test_close_cancels_queued_jobs_without_waiting_for_them(local, monkeypatch):
         release.wait(30)
         raise StageError("stage u1 went away")
 
-    monkeypatch.setattr(measure_service, "measure_frd", blocked_measurement)
+    monkeypatch.setattr(measure_service, "measure_dataset", blocked_measurement)
     running = _local_query(session, "frd", {"name": "a"})
     assert entered.wait(5)
     queued = [_local_query(session, "frd", {"name": n}) for n in ("b", "c")]

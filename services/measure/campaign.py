@@ -18,7 +18,7 @@ from stagehil.axes import AXES
 from stagehil.datafile import write_json_atomic
 from stagehil.frd import FRD
 from stagehil.measure.client import StageClient, StageError, experiment_name
-from stagehil.measure.excitation import MultisineSpec
+from stagehil.measure.excitation import MultisineSpec, default_frd_experiments
 from stagehil.measure.frd import FRDEstimate, estimate_frd
 from stagehil.measure.spectra import scan_spectra
 from stagehil.spectra import Spectra
@@ -126,6 +126,34 @@ def _describe(bank: dict | None) -> str:
         return "no filter"
     axes = bank.get("axes") or {}
     return "filters on " + ", ".join(f"{a} ({len(r)} resonances)" for a, r in axes.items())
+
+
+def measure_dataset(
+    client: StageClient,
+    kind: str,
+    directory: Path,
+    name: str,
+    design: dict | None = None,
+    timeout_s: float = 600.0,
+) -> tuple[Path, FRDMeasurement | SpectraMeasurement]:
+    """One measurement job, as the CLI and the measurement service run it: measure ``kind``
+    (``frd``: the default orthogonal multisines, no design; ``spectra``: a scan with ``design``'s
+    filters or none), then write ``<directory>/<name>.npz`` and its sidecar. Returns the path and
+    the measurement. Raises StageError (the stage), ValueError (the estimation), OSError (writing);
+    nothing is written unless the measurement succeeded."""
+    if kind == "frd":
+        if design is not None:
+            raise ValueError("the FRD is measured without filters (G excludes F): no design")
+        result: FRDMeasurement | SpectraMeasurement = measure_frd(
+            client, default_frd_experiments(), timeout_s
+        )
+        data: FRD | Spectra = result.estimate.frd
+    elif kind == "spectra":
+        result = measure_spectra(client, design, timeout_s)
+        data = result.spectra
+    else:
+        raise ValueError(f"measurement kind must be 'frd' or 'spectra', got {kind!r}")
+    return write_dataset(directory, name, data, result.sidecar(client.stage_id)), result
 
 
 def write_dataset(directory: Path, name: str, obj: FRD | Spectra, sidecar: dict) -> Path:

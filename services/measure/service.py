@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
 import queue
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -32,9 +34,8 @@ from pathlib import Path
 
 from stagehil import bus
 from stagehil.datafile import json_safe
-from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
+from stagehil.measure.campaign import measure_dataset
 from stagehil.measure.client import StageClient
-from stagehil.measure.excitation import default_frd_experiments
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
@@ -88,7 +89,15 @@ class Job:
 class MeasureService:
     """Zenoh front of the measurement campaigns for one stage."""
 
-    def __init__(self, session, stage_id: str, data_dir: Path, timeout_s: float = 900.0) -> None:
+    def __init__(
+        self,
+        session,
+        stage_id: str,
+        data_dir: Path,
+        timeout_s: float = 900.0,
+        listen: tuple[str, ...] = (),
+    ) -> None:
+        self.listen = tuple(listen)
         self.session, self.stage_id, self.data_dir, self.timeout_s = (
             session,
             stage_id,
@@ -165,6 +174,10 @@ class MeasureService:
             return {
                 "ok": True,
                 "stage": self.stage_id,
+                "stage_alive": self.client.stage_alive,
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "listen": list(self.listen),
                 "data_dir": str(self.data_dir),
                 "jobs": [j.to_dict() for j in self._all.values()],
             }
@@ -181,13 +194,9 @@ class MeasureService:
                     continue
                 job.state = "running"
             try:
-                if job.kind == "frd":
-                    result = measure_frd(self.client, default_frd_experiments(), self.timeout_s)
-                    data = result.estimate.frd
-                else:
-                    result = measure_spectra(self.client, job.design, self.timeout_s)
-                    data = result.spectra
-                path = write_dataset(self.data_dir, job.name, data, result.sidecar(self.stage_id))
+                path, result = measure_dataset(
+                    self.client, job.kind, self.data_dir, job.name, job.design, self.timeout_s
+                )
                 with self._lock:
                     job.summary = json_safe({"stage_s": result.stage_s, "wall_s": result.wall_s})
                     job.path, job.state = str(path), "done"
@@ -209,12 +218,21 @@ def serve(
     connect: tuple[str, ...] = (),
     stop: threading.Event | None = None,
 ) -> None:
-    """Run the measurement service for ``stage_id`` until ``stop`` is set."""
+    """Run the measurement service for ``stage_id`` until ``stop`` is set.
+
+    Raises ``bus.DuplicateIdError`` if a measurement service for this stage is alive on the bus;
+    warns if nobody can reach it (no endpoint) or a connect endpoint is unreachable."""
     import zenoh
 
     stop = stop or threading.Event()
     with zenoh.open(bus.zenoh_config(mode, listen, connect)) as session:
-        service = MeasureService(session, stage_id, data_dir)
+        what = f"measurement service of stage {stage_id}"
+        for warning in bus.reachability_warnings(session, what, listen, connect):
+            log.warning("%s", warning)
+        bus.refuse_duplicate(
+            session, bus.measure_key(stage_id), bus.measure_key(stage_id, "cmd/status"), what
+        )
+        service = MeasureService(session, stage_id, data_dir, listen=tuple(listen))
         log.info("measurement service for stage %s, data in %s", stage_id, data_dir)
         try:
             stop.wait()

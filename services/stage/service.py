@@ -21,7 +21,9 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import os
 import queue
+import socket
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -140,6 +142,7 @@ class StageService:
     batch_s: float = 0.01
     max_experiment_s: float = MAX_EXPERIMENT_S
     max_excitation: float = MAX_EXCITATION
+    listen: tuple[str, ...] = ()  # the session's listen endpoints (reported in status)
     _jobs: queue.Queue = field(default_factory=queue.Queue, init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False)  # the state below
     _plan_lock: threading.Lock = field(default_factory=threading.Lock, init=False)  # plan + enqueue
@@ -322,6 +325,9 @@ class StageService:
             return {
                 "ok": True,
                 "stage": self.stage_id,
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "listen": list(self.listen),
                 "state": "failed" if failure else ("running" if current else "idle"),
                 "error": failure,
                 "current": current,
@@ -464,18 +470,26 @@ def serve(
     batch_s: float = 0.01,
     stop: threading.Event | None = None,
 ) -> None:
-    """Run one stage service until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM)."""
+    """Run one stage service until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM).
+
+    Raises ``bus.DuplicateIdError`` (before the FMU is built) if a stage with this id is alive on
+    the bus; warns if nobody can reach it (no endpoint) or a connect endpoint is unreachable."""
     import zenoh
 
     stop = stop or threading.Event()
-    with (
-        StageLoop(rate_hz=rate_hz, seed=seed, noise=noise, disturbances=disturbances) as loop,
-        zenoh.open(bus.zenoh_config(mode, listen, connect)) as session,
-    ):
-        service = StageService(session, stage_id, loop, paced=paced, batch_s=batch_s)
-        service.start()
-        log.info("stage %s running (%s Hz, %s)", stage_id, rate_hz, "paced" if paced else "free-running")
-        try:
-            stop.wait()
-        finally:
-            service.close()
+    with zenoh.open(bus.zenoh_config(mode, listen, connect)) as session:
+        for warning in bus.reachability_warnings(session, f"stage {stage_id}", listen, connect):
+            log.warning("%s", warning)
+        bus.refuse_duplicate(
+            session, bus.stage_key(stage_id), bus.stage_cmd_key(stage_id, "status"), f"stage {stage_id}"
+        )
+        with StageLoop(rate_hz=rate_hz, seed=seed, noise=noise, disturbances=disturbances) as loop:
+            service = StageService(
+                session, stage_id, loop, paced=paced, batch_s=batch_s, listen=tuple(listen)
+            )
+            service.start()
+            log.info("stage %s running (%s Hz, %s)", stage_id, rate_hz, "paced" if paced else "free-running")
+            try:
+                stop.wait()
+            finally:
+                service.close()
