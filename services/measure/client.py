@@ -96,6 +96,7 @@ class _Pending:
     batches: list = field(default_factory=list)
     record: dict | None = None
     activity: float = field(default_factory=time.monotonic)  # when something last arrived
+    relinked: bool = False  # the link to the stage was lost and came back while waiting
 
 
 class StageClient:
@@ -260,7 +261,9 @@ class StageClient:
                 f"{record.get('error') or 'no reason given'} ({got} of {expected} samples received){note}"
             )
         batches = sorted(pending.batches, key=lambda b: b.seq)
-        data = _complete(batches, expected, name, undecodable=bad)
+        if pending.relinked:
+            note += "; the link to the stage was lost and re-established during the experiment"
+        data = _complete(batches, expected, name, note=note, expected_batches=record.get("batches"))
         return ExperimentData(self.stage_id, name, data, rate_hz, record)
 
     def _ended_per_status(self, name: str) -> tuple[bool, dict | None]:
@@ -311,6 +314,7 @@ class StageClient:
                         f"the stage stopped, or the link to it was lost for more than {bus.LEASE_MS} ms)"
                     )
                 reconnected = self._appearances != appearances
+                pending.relinked |= reconnected
                 if reconnected or now - pending.activity >= self.stall_s:
                     appearances = self._appearances
                     self._cond.release()  # the readers must keep running while we ask
@@ -342,16 +346,24 @@ def _undecodable_note(n: int) -> str:
 
 
 def _complete(
-    batches: list[bus.SignalBatch], expected: int, experiment: str, undecodable: int = 0
+    batches: list[bus.SignalBatch],
+    expected: int,
+    experiment: str,
+    undecodable: int = 0,
+    note: str = "",
+    expected_batches: int | None = None,
 ) -> np.ndarray:
-    """Concatenate the batches, refusing gaps in ``seq`` or a missing sample count."""
+    """Concatenate the batches, refusing gaps in ``seq`` or a missing sample count.
+    ``expected_batches`` (the end record's count) also counts batches missing at either end."""
     seqs = np.array([b.seq for b in batches])
     gaps = int(np.sum(np.diff(seqs) - 1)) if seqs.size > 1 else 0
+    if expected_batches is not None:
+        gaps = max(gaps, expected_batches - len(batches))
     rows = sum(b.data.shape[0] for b in batches)
     if gaps or rows != expected:
         raise StageError(
             f"experiment {experiment}: {gaps} batch(es) lost in transit, {expected - rows} of "
             f"{expected} samples missing; refusing to compute from incomplete data"
-            + _undecodable_note(undecodable)
+            + (note or _undecodable_note(undecodable))
         )
     return np.concatenate([b.data for b in batches])
