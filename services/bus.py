@@ -28,7 +28,9 @@ End-of-experiment record (``stagehil.experiment/1``), published once after every
 (done, stopped or failed), after the experiment's last batch and through the same FIFO, never
 dropped: UTF-8 JSON ``{"format": "stagehil.experiment/1", "stage": id, "experiment": str,
 "state": "done" | "stopped" | "failed", "error": str | null, "samples": n, "batches": k,
-"filter": <the stagehil.filterbank/1 installed during the run> | null}``; ``samples`` and
+"filter": <the stagehil.filterbank/1 installed during the run> | null, "design": {"provenance",
+"forced", "overridden"} | null}`` (``design``: where the installed filters' design came from, see
+``stagehil.provenance``, and whether it was installed by force); ``samples`` and
 ``batches`` count what the stage produced (published or dropped), ``error`` says why an
 experiment stopped or failed. A client waits for this record, not for the batch flagged ``last``
 (which a stopped or failed experiment never sends, and a slow network may drop).
@@ -242,6 +244,7 @@ def experiment_record(
     samples: int,
     batches: int,
     filter: dict | None,
+    design: dict | None = None,
 ) -> dict:
     """An end-of-experiment record (``stagehil.experiment/1``, see the module docstring)."""
     if state not in EXPERIMENT_STATES:
@@ -255,6 +258,7 @@ def experiment_record(
         "samples": int(samples),
         "batches": int(batches),
         "filter": filter,
+        "design": design,
     }
 
 
@@ -274,8 +278,9 @@ def decode_experiment_record(payload: bytes) -> dict:
             raise ValueError(f"experiment record {key!r} must be an integer >= 0, got {rec.get(key)!r}")
     if rec.get("error") is not None and not isinstance(rec["error"], str):
         raise ValueError(f"experiment record 'error' must be a string or null, got {rec['error']!r}")
-    if rec.get("filter") is not None and not isinstance(rec["filter"], dict):
-        raise ValueError("experiment record 'filter' must be an object or null")
+    for key in ("filter", "design"):
+        if rec.get(key) is not None and not isinstance(rec[key], dict):
+            raise ValueError(f"experiment record {key!r} must be an object or null")
     return rec
 
 

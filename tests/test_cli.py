@@ -52,6 +52,12 @@ def test_readme_example_end_to_end(tmp_path):
     )
     assert abs(pct - expected) < 0.051
     assert "stability (optimized): stable" in res.stdout
+    no_sidecar = {"stage": None, "kind": None, "created": None}  # the example has no measurement sidecars
+    assert data["provenance"] == {
+        "frd": [{"file": "frd.npz", **no_sidecar}],
+        "spectra": {"file": "spectra.npz", **no_sidecar},
+        "stages": [],
+    }
 
 
 def test_design_on_bad_input_says_what_is_wrong(tmp_path):

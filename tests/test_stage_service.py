@@ -284,6 +284,33 @@ def test_a_certified_filter_changes_the_next_scan(stage):
     assert query(session, bus.stage_cmd_key("t1", "filter"), {"clear": True})["filter"] is None
 
 
+def test_a_design_for_another_stage_or_axis_set_is_refused_unless_forced(stage):
+    _, session, _, _ = stage
+    design = _model_design(5000.0, K=3.0)
+    elsewhere = {**design, "axes": list(AXES), "provenance": {"frd": [], "spectra": {}, "stages": ["s7"]}}
+    reply = query(session, bus.stage_cmd_key("t1", "filter"), elsewhere)
+    assert reply == {
+        "ok": False,
+        "error": "filter refused: the design was made from data of stage s7, this is stage t1 "
+        '(send it with "force": true to install it anyway)',
+    }
+    two_axes = {**design, "axes": ["x", "y"]}
+    reply = query(session, bus.stage_cmd_key("t1", "filter"), two_axes)
+    assert reply["error"].startswith(
+        "filter refused: the design was made for axes ['x', 'y'], this stage has"
+    )
+    assert query(session, bus.stage_cmd_key("t1", "status"))["filter"] is None  # nothing installed
+    reply = query(session, bus.stage_cmd_key("t1", "filter"), {**elsewhere, "force": True})
+    assert reply["ok"] and reply["design"]["forced"] is True, reply
+    status = query(session, bus.stage_cmd_key("t1", "status"))
+    assert status["design"]["provenance"]["stages"] == ["s7"]
+    assert status["design"]["overridden"] == ["the design was made from data of stage s7, this is stage t1"]
+    mine = {**design, "axes": list(AXES), "provenance": {"frd": [], "spectra": {}, "stages": ["t1"]}}
+    reply = query(session, bus.stage_cmd_key("t1", "filter"), mine)
+    assert reply["ok"] and reply["design"]["forced"] is False and reply["design"]["overridden"] == []
+    assert query(session, bus.stage_cmd_key("t1", "filter"), {"clear": True})["design"] is None
+
+
 def test_sigterm_during_a_scan_stops_within_five_seconds(tmp_path):
     """Its own (paced, so the scan takes real time) stage: SIGTERM mid-scan ends the process within
     5 s, and the waiting client gets the end record saying "stopped", not a timeout."""

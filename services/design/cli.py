@@ -13,6 +13,7 @@ from stagehil.design.ccp import Iterate
 from stagehil.design.config import ConfigError, load_config
 from stagehil.design.engine import design
 from stagehil.frd import FRD
+from stagehil.provenance import design_provenance
 from stagehil.spectra import Spectra
 
 
@@ -49,7 +50,7 @@ def run_design(
     except (DataError, ConfigError, ValueError) as exc:
         print(f"stagehil design: error: {exc}", file=sys.stderr)
         return 2
-    write_json_atomic(out, result.to_json())
+    write_json_atomic(out, {**result.to_json(), "provenance": design_provenance(frd_paths, spectra_path)})
     print("RMS errors over all regions in nm (translations) and nrad (rotations):")
     print(result.table(unit_scale=1e9))
     for name, cert in result.stability.items():

@@ -68,6 +68,7 @@ class Experiment:
     stats: RunStats | None = None
     error: str | None = None
     filter: dict | None = None  # the filter bank installed while it ran
+    design: dict | None = None  # and the provenance of its design
     record: dict | None = None  # its end-of-experiment record, once it ended
     samples: int = field(init=False)
     rate_hz: float = field(init=False)
@@ -153,6 +154,7 @@ class StageService:
     _names: set = field(default_factory=set, init=False)  # every name used since start
     _counter: itertools.count = field(default_factory=lambda: itertools.count(1), init=False)
     _filter_json: dict | None = field(default=None, init=False)
+    _design: dict | None = field(default=None, init=False)  # provenance of the installed design
     _failure: str | None = field(default=None, init=False)
 
     @property
@@ -251,12 +253,17 @@ class StageService:
 
         Refused while an experiment runs or is queued, after an FMU failure, and unless the design's
         optimized filters carry a ``stable`` certificate and the stage's exact closed loop with them
-        is stable.
+        is stable. Refused, unless the request also says ``"force": true``, if the design was made
+        for another axis set or from another stage's data (its ``axes`` and ``provenance``, see
+        ``stagehil.provenance``). What was installed, and from where, is in ``status["design"]``.
         """
         clear = request.get("clear", False)
         if clear is not True and clear is not False:
             raise ValueError(f"'clear' must be true or false, got {clear!r}")
-        bank = None
+        force = request.get("force", False)
+        if force is not True and force is not False:
+            raise ValueError(f"'force' must be true or false, got {force!r}")
+        bank, design = None, None
         if not clear:
             if request.get("format") != DESIGN_FORMAT:
                 return {
@@ -285,6 +292,22 @@ class StageService:
                 bank = FilterBank.from_json(filters["optimized"])
             except (ValueError, KeyError, TypeError) as exc:
                 raise ValueError(f"'filters.optimized' is not a valid stagehil.filterbank/1: {exc}") from None
+            unknown = [a for a in bank.axes if a not in AXES]
+            if unknown:
+                raise ValueError(f"'filters.optimized' has axes {unknown} that this stage does not have")
+            mismatches = self._design_mismatches(request)
+            if mismatches and not force:
+                return {
+                    "ok": False,
+                    "error": "filter refused: " + "; ".join(mismatches) + ' (send it with "force": true '
+                    "to install it anyway)",
+                }
+            provenance = request.get("provenance")
+            design = {
+                "provenance": provenance if isinstance(provenance, dict) else None,
+                "forced": bool(mismatches),
+                "overridden": mismatches,
+            }
             if (refusal := self._filter_refusal()) is not None:  # before the costly check
                 return refusal
             radius = closed_loop_radius(self.loop, bank)
@@ -299,7 +322,25 @@ class StageService:
                 return refusal
             self.loop.install_filter(bank)
             self._filter_json = None if bank is None else bank.to_json()
-            return {"ok": True, "filter": self._filter_json}
+            self._design = design
+            if design is not None and design["forced"]:
+                log.warning(
+                    "stage %s: design installed by force: %s", self.stage_id, "; ".join(design["overridden"])
+                )
+            return {"ok": True, "filter": self._filter_json, "design": design}
+
+    def _design_mismatches(self, request: dict) -> list[str]:
+        """Why a design result was not made for this stage (its axis set, the stage of its data)."""
+        out = []
+        axes = request.get("axes")
+        if isinstance(axes, list) and set(axes) != set(AXES):
+            out.append(f"the design was made for axes {axes}, this stage has {list(AXES)}")
+        provenance = request.get("provenance")
+        stages = provenance.get("stages") if isinstance(provenance, dict) else None
+        if isinstance(stages, list) and stages and stages != [self.stage_id]:
+            names = ", ".join(str(s) for s in stages)
+            out.append(f"the design was made from data of stage {names}, this is stage {self.stage_id}")
+        return out
 
     def _filter_refusal(self, locked: bool = False) -> dict | None:
         if not locked:
@@ -337,6 +378,7 @@ class StageService:
                 "paced": self.paced,
                 "max_experiment_s": self.max_experiment_s,
                 "filter": self._filter_json,
+                "design": self._design,
                 "published": self.publisher.published,
                 "dropped": self.publisher.dropped,
                 "history": [e.summary() for e in self._history],
@@ -403,6 +445,7 @@ class StageService:
                 shutting_down = self._stop.is_set()
                 if not shutting_down:  # from here on the experiment is no longer "queued"
                     self._current, exp.state, exp.filter = exp, "running", self._filter_json
+                    exp.design = self._design
             if shutting_down:
                 self._end(exp, "stopped", "the stage shut down before the experiment started", counts)
                 continue
@@ -431,6 +474,7 @@ class StageService:
             samples=counts["samples"],
             batches=counts["batches"],
             filter=exp.filter,
+            design=exp.design,
         )
         with self._lock:
             exp.state, exp.error, exp.record = state, error, record
