@@ -163,6 +163,8 @@ def _cmd_measure(args: argparse.Namespace) -> int:
             return _error(cmd, f"--filter {args.filter}: not JSON ({exc})", 2)
         except ValueError as exc:
             return _error(cmd, f"--filter {args.filter}: {exc}", 2)
+        if args.force:  # install it even if it was made for another stage or axis set
+            design = {**design, "force": True}
     config, code = _zenoh_config(cmd, args)
     if code is not None:
         return code
@@ -320,6 +322,11 @@ def build_parser() -> argparse.ArgumentParser:
     m_spec = measure_sub.add_parser("spectra", help="an 8-region scan -> error spectra file")
     m_spec.add_argument(
         "--filter", type=Path, default=None, help="design result.json to install for the scan"
+    )
+    m_spec.add_argument(
+        "--force",
+        action="store_true",
+        help="install --filter even if it was designed for another stage or axis set",
     )
     for p in (m_frd, m_spec):
         p.add_argument("--stage", required=True, help="stage id")
