@@ -5,7 +5,8 @@
 It prints ``ready`` once it follows the stage, collects the batches of the next experiment, and
 when the experiment's end record arrives (or it is told it lost the link: the stage's liveliness
 token disappeared) prints one JSON line: batches and samples received, ``seq`` gaps, the end
-record, ``lost_link``, and the latency (arrival minus the batch's ``wall_time``) p50/p99 in ms.
+record, ``lost_link``, the time from the first to the last batch (``wall_s``), and the latency
+(arrival minus the batch's ``wall_time``) p50/p99 in ms.
 
 The pattern that keeps every subscriber whole: samples go into a Zenoh FIFO channel
 (``zenoh.handlers.FifoChannel``) and are handled here, on the application's thread, never in a
@@ -63,6 +64,7 @@ def main() -> None:
             raise SystemExit(f"stage {args.stage} not found")
         print("ready", flush=True)
         seqs, latencies, samples, record, experiment = [], [], 0, None, None
+        first = last = None  # arrival (wall clock, s) of the first and the last batch
         deadline = time.monotonic() + args.timeout
         while record is None and not lost.is_set() and time.monotonic() < deadline:
             sample = sub.try_recv()
@@ -84,6 +86,7 @@ def main() -> None:
             samples += data.shape[0]
             seqs.append(meta["seq"])
             latencies.append(arrived - meta["wall_time"])
+            first, last = first or arrived, arrived
             if args.delay_ms:
                 time.sleep(args.delay_ms / 1000.0)
         sub.undeclare()
@@ -98,6 +101,7 @@ def main() -> None:
                 "seq_gaps": int(np.sum(np.diff(seqs) - 1)) if len(seqs) > 1 else 0,
                 "record": record,
                 "lost_link": lost.is_set(),
+                "wall_s": (last - first) if first is not None else 0.0,
                 "latency_p50_ms": float(np.percentile(lat_ms, 50)),
                 "latency_p99_ms": float(np.percentile(lat_ms, 99)),
             }
