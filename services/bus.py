@@ -50,7 +50,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -128,6 +129,22 @@ def zenoh_config(
     cfg.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
     cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES))
     return cfg
+
+
+@contextmanager
+def open_session(config) -> Iterator:
+    """``zenoh.open(config)`` closed on exit; a close that fails (e.g. "close operation timed out"
+    while a peer is stopped) is logged, not raised, so a service still exits cleanly."""
+    import zenoh
+
+    session = zenoh.open(config)
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as exc:
+            logging.getLogger(__name__).warning("closing the zenoh session: %s", exc)
 
 
 @dataclass(frozen=True)

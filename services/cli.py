@@ -135,6 +135,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     """``stagehil measure frd|spectra``: 0 written, 1 measurement failed (the stage refused, lost
     data, the estimation failed, the output could not be written), 2 bad input (stage id, endpoint,
     --filter, --out), checked before measuring."""
+    import contextlib
     import json
 
     import zenoh
@@ -168,11 +169,12 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     config, code = _zenoh_config(cmd, args)
     if code is not None:
         return code
+    opened = contextlib.ExitStack()
     try:
-        session = zenoh.open(config)
+        session = opened.enter_context(bus.open_session(config))
     except zenoh.ZError as exc:
         return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 2)
-    with session:
+    with opened:
         unreachable = bus.unreachable_endpoints(session, args.connect)
         if unreachable and len(unreachable) == len(args.connect) and not args.listen:
             reasons = "; ".join(f"{e}: {r}" for e, r in unreachable.items())

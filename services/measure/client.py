@@ -211,6 +211,7 @@ class StageClient:
         """Send ``cmd/<name>`` and return the reply; raise StageError on refusal or silence."""
         key = bus.stage_cmd_key(self.stage_id, name)
         timeout = self.query_timeout_s if timeout_s is None else timeout_s
+        t0 = time.monotonic()
         replies = list(self.session.get(key, payload=bus.encode_json(payload or {}), timeout=timeout))
         for reply in replies:
             if reply.ok is not None:
@@ -218,6 +219,11 @@ class StageClient:
                 if not answer.get("ok"):
                     raise StageError(f"stage {self.stage_id} refused {name}: {answer.get('error')}")
                 return answer
+        if time.monotonic() - t0 < 0.9 * timeout:  # the query ended without an answer: nobody there
+            raise StageError(
+                f"stage {self.stage_id} did not answer {key}: it is not on the bus, or the link to it "
+                "was lost (is it running, and is this session connected to it?)"
+            )
         raise StageError(
             f"stage {self.stage_id} did not answer {key} within {timeout} s "
             f"(is it running, and is this session connected to it?)"
@@ -322,7 +328,7 @@ class StageClient:
                         answered, record = self._ended_per_status(name)
                     finally:
                         self._cond.acquire()
-                    pending.activity = time.monotonic()
+                    pending.activity = last_tick = time.monotonic()  # (the query's time is no pause)
                     if answered and record is not None and pending.record is None:
                         pending.record = record  # the record on the bus was lost (or is still on its way)
                         break

@@ -222,10 +222,8 @@ def serve(
 
     Raises ``bus.DuplicateIdError`` if a measurement service for this stage is alive on the bus;
     warns if nobody can reach it (no endpoint) or a connect endpoint is unreachable."""
-    import zenoh
-
     stop = stop or threading.Event()
-    with zenoh.open(bus.zenoh_config(mode, listen, connect)) as session:
+    with bus.open_session(bus.zenoh_config(mode, listen, connect)) as session:
         what = f"measurement service of stage {stage_id}"
         for warning in bus.reachability_warnings(session, what, listen, connect):
             log.warning("%s", warning)

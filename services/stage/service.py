@@ -518,10 +518,8 @@ def serve(
 
     Raises ``bus.DuplicateIdError`` (before the FMU is built) if a stage with this id is alive on
     the bus; warns if nobody can reach it (no endpoint) or a connect endpoint is unreachable."""
-    import zenoh
-
     stop = stop or threading.Event()
-    with zenoh.open(bus.zenoh_config(mode, listen, connect)) as session:
+    with bus.open_session(bus.zenoh_config(mode, listen, connect)) as session:
         for warning in bus.reachability_warnings(session, f"stage {stage_id}", listen, connect):
             log.warning("%s", warning)
         bus.refuse_duplicate(
