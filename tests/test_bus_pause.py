@@ -129,7 +129,7 @@ def test_paused_client_and_paused_stage_end_the_measurement(tmp_path):
         # and says why its data is incomplete
         assert pc_end["state"] == "done"
         assert pc_outcome["ok"] is False, pc_outcome
-        assert "lost in transit" in pc_outcome["error"] and "0 batch(es)" not in pc_outcome["error"]
+        assert "lost in transit" in pc_outcome["error"] and " 0 batch(es)" not in pc_outcome["error"]
         assert pc_outcome["error"].endswith(
             "the link to the stage was lost and re-established during the experiment"
         )

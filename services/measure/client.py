@@ -127,7 +127,7 @@ class StageClient:
         self._pending: dict[str, _Pending] = {}
         self._cond = threading.Condition()
         self._token: bool | None = None  # the stage's liveliness token: seen, gone, unknown
-        self._appearances = 0  # how often the token appeared (a new link to the stage)
+        self._appearances = 0  # how often the token came back after it was gone (a new link)
         self._signals_key = bus.signals_key(stage_id)
         self._experiments_key = bus.experiments_key(stage_id)
         # one subscriber for both keys: one reader thread, so a record is handled after the
@@ -150,8 +150,9 @@ class StageClient:
 
         with self._cond:
             if sample.kind == zenoh.SampleKind.PUT:
+                if self._token is False:  # it was gone: a new link to the stage
+                    self._appearances += 1
                 self._token = True
-                self._appearances += 1
             else:
                 self._token = False
             self._cond.notify_all()
