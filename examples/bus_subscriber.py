@@ -65,6 +65,7 @@ def main() -> None:
         print("ready", flush=True)
         seqs, latencies, samples, record, experiment = [], [], 0, None, None
         first = last = None  # arrival (wall clock, s) of the first and the last batch
+        stamped = 0  # batches with a Zenoh timestamp (sample.timestamp, set by the stage)
         deadline = time.monotonic() + args.timeout
         while record is None and not lost.is_set() and time.monotonic() < deadline:
             sample = sub.try_recv()
@@ -87,6 +88,7 @@ def main() -> None:
             seqs.append(meta["seq"])
             latencies.append(arrived - meta["wall_time"])
             first, last = first or arrived, arrived
+            stamped += sample.timestamp is not None
             if args.delay_ms:
                 time.sleep(args.delay_ms / 1000.0)
         sub.undeclare()
@@ -102,6 +104,7 @@ def main() -> None:
                 "record": record,
                 "lost_link": lost.is_set(),
                 "wall_s": (last - first) if first is not None else 0.0,
+                "timestamped": stamped,
                 "latency_p50_ms": float(np.percentile(lat_ms, 50)),
                 "latency_p99_ms": float(np.percentile(lat_ms, 99)),
             }

@@ -39,6 +39,52 @@ def test_signals_codec_decodes_with_plain_numpy():
         bus.decode_signals(payload, b"\xff")
 
 
+def test_wall_time_round_trip_and_refusal():
+    data = np.zeros((3, len(bus.COLUMNS)))
+    payload, attachment = bus.encode_signals(bus.SignalBatch("s1", 1, "e", data, wall_time=1.8e9 + 0.25))
+    assert json.loads(attachment)["wall_time"] == 1.8e9 + 0.25
+    assert bus.decode_signals(payload, attachment).wall_time == 1.8e9 + 0.25
+    meta = json.loads(attachment)
+    for bad in ("now", True, float("nan")):
+        with pytest.raises(ValueError, match="'wall_time' must be a number"):
+            bus.decode_signals(payload, json.dumps({**meta, "wall_time": bad}).encode())
+    del meta["wall_time"]  # optional: a batch without it decodes with wall_time None
+    assert bus.decode_signals(payload, json.dumps(meta).encode()).wall_time is None
+
+
+def test_every_queryable_answers_through_one_helper(caplog):
+    """``bus.answer_query``: a refusal for bad JSON or a ValueError, an internal error (logged)
+    for anything else, and for a reply that cannot be encoded; every query gets exactly one reply."""
+    import zenoh
+
+    def handle(request: dict) -> dict:
+        if request.get("boom"):
+            raise RuntimeError("boom")
+        if request.get("unencodable"):
+            return {"ok": True, "x": object()}
+        if "n" not in request:
+            raise ValueError("missing n")
+        return {"ok": True, "n": request["n"]}
+
+    log = logging.getLogger("test.answer")
+    with zenoh.open(bus.zenoh_config("peer")) as session:
+        q = session.declare_queryable("t/cmd/x", lambda query: bus.answer_query(query, "x", handle, log))
+
+        def ask(payload: bytes) -> list[dict]:
+            replies = session.get("t/cmd/x", payload=payload, timeout=5)
+            return [bus.decode_json(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+
+        assert ask(b'{"n": 3}') == [{"ok": True, "n": 3}]
+        assert ask(b"{}") == [{"ok": False, "error": "x: missing n"}]
+        assert ask(b"[") == [{"ok": False, "error": ask(b"[")[0]["error"]}]
+        assert ask(b"[")[0]["error"].startswith("x: x request is not valid JSON")
+        assert ask(b'{"boom": true}') == [{"ok": False, "error": "x: internal error: RuntimeError('boom')"}]
+        (reply,) = ask(b'{"unencodable": true}')
+        assert reply["ok"] is False and reply["error"].startswith("x: internal error: reply not encodable")
+        q.undeclare()
+    assert any("x reply not encodable" in r.getMessage() and r.exc_info for r in caplog.records)
+
+
 @pytest.mark.parametrize(
     ("change", "match"),
     [

@@ -165,6 +165,7 @@ def test_free_running_every_subscriber_gets_every_batch_or_is_told(stages):
     seconds = 4
     fast, (slow,), status = _run(stages["bf"], "bf", seconds, ())
     assert _complete(fast, seconds), fast
+    assert fast["timestamped"] == fast["batches"]  # every batch has a Zenoh timestamp, too
     assert _complete(slow, seconds) or slow["lost_link"], slow
     assert status["dropped"] == 0
 

@@ -113,6 +113,7 @@ def test_paused_client_and_paused_stage_end_the_measurement(tmp_path):
             time.sleep(1.0)
             paused_client.send_signal(signal.SIGSTOP)
             ps.send_signal(signal.SIGSTOP)
+            paused_at = time.time()
             time.sleep(PAUSE_S)
             for proc in (paused_client, ps):
                 proc.send_signal(signal.SIGCONT)
@@ -136,7 +137,7 @@ def test_paused_client_and_paused_stage_end_the_measurement(tmp_path):
         assert pc_outcome["end"] - resumed < 10.0
         # the paused stage: its client hears it is gone (within the lease), long before its end
         assert outcome["error"].startswith("stage ps is gone during excite-"), outcome
-        assert outcome["end"] < resumed
+        assert outcome["end"] - paused_at < 3.0  # the bus lease (2 s), not a timeout
         assert ps_end["state"] == "done"  # and the stage itself ran on after its pause
     finally:
         if paused_client is not None and paused_client.poll() is None:
