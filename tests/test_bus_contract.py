@@ -149,6 +149,7 @@ def test_a_slow_callback_subscriber_is_not_cut_off(stages):
     cb = _CallbackSubscriber(port, "bf")
     try:
         with client_session(port) as session:
+            wait_alive(session, bus.stage_key("bf"))
             reply = query(session, bus.stage_cmd_key("bf", "excite"), {"spec": _spec(seconds)})
             assert reply["ok"], reply
             cb.wait(120)
