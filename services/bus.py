@@ -55,13 +55,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
+from stagehil import formats
 from stagehil.axes import AXES
 from stagehil.datafile import json_safe
 
 LEASE_MS = 2000  # a peer silent for this long is dead: its links and liveliness tokens are dropped
 KEEP_ALIVES = 4  # keep-alive messages per lease
-SIGNALS_FORMAT = "stagehil.signals/1"
-EXPERIMENT_FORMAT = "stagehil.experiment/1"
+SIGNALS_FORMAT = formats.SIGNALS
+EXPERIMENT_FORMAT = formats.EXPERIMENT
 EXPERIMENT_STATES = ("done", "stopped", "failed")
 PHASES = ("idle", "accelerate", "constant", "decelerate", "step", "excite")
 SIGNAL_GROUPS = ("reference", "error", "plant_input", "excitation")
@@ -310,10 +311,14 @@ def decode_json(payload: bytes | None, what: str = "payload") -> dict:
     """Parse a JSON object payload (empty -> ``{}``); raises ValueError naming ``what``."""
     if not payload:
         return {}
+    from stagehil.safefile import MAX_DEPTH, InputLimitError, loads_json_bounded
+
     try:
-        obj = json.loads(bytes(payload).decode())
+        obj = loads_json_bounded(bytes(payload).decode(), what, MAX_DEPTH)  # depth-limited
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{what} is not valid JSON: {exc}") from None
+    except InputLimitError as exc:
+        raise ValueError(str(exc)) from None
     if not isinstance(obj, dict):
         raise ValueError(f"{what} must be a JSON object, got {type(obj).__name__}")
     return obj
@@ -335,6 +340,8 @@ def answer_query(query, command: str, handle: Callable[[dict], dict], logger: lo
         reply = {"ok": False, "error": f"{command}: {exc}"}
     except KeyError as exc:
         reply = {"ok": False, "error": f"{command}: missing key {exc}"}
+    except RecursionError:
+        reply = {"ok": False, "error": f"{command}: the request is nested too deeply to parse"}
     except Exception as exc:  # every query gets an answer: the caller must not wait in vain
         logger.exception("%s request failed", command)
         reply = {"ok": False, "error": f"{command}: internal error: {exc!r}"}

@@ -4,42 +4,45 @@ A measured dataset has a JSON sidecar beside it (``<name>.json``, see ``stagehil
 naming the stage it was measured on. A design made from such files records, in its result's
 ``provenance`` field::
 
-    {"frd": [{"file": "frd.npz", "stage": "s1", "kind": "frd", "created": 1.8e9}, ...],
-     "spectra": {"file": "scan.npz", "stage": "s1", "kind": "spectra", "created": 1.8e9},
+    {"frd": [{"file": "frd.npz", "stage": "s1", "kind": "frd", "created": 1.8e9, "sha256": "..."}],
+     "spectra": {"file": "scan.npz", "stage": "s1", "kind": "spectra", "created": 1.8e9, ...},
      "stages": ["s1"]}
 
-``stage`` is null for a file without a (valid) sidecar, e.g. data from elsewhere; ``stages`` lists
-the distinct stage ids found. A stage refuses a design whose ``stages`` name another stage.
-Sidecars are read as data only (a regular file of at most 1 MB beside the dataset).
+``stage`` (and the rest) is null for a file without a verified sidecar (``stagehil.dataset``), e.g.
+data from elsewhere; ``sha256`` is the digest of the file the design was made from; ``stages``
+lists the distinct stage ids found. A stage refuses a design whose ``stages`` name another stage.
+Sidecars are read as data only (``stagehil.dataset``; a symlinked sidecar is ignored).
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
-MAX_SIDECAR_BYTES = 1 << 20
+from stagehil import dataset
+from stagehil.datafile import DataError
 
 
 def dataset_origin(path: Path | str) -> dict:
-    """``{"file", "stage", "kind", "created"}`` of a dataset file, from its sidecar if it has one."""
+    """``{"file", "stage", "kind", "created", "sha256"}`` of a dataset file, from its sidecar if it
+    has a verified one (``stagehil.dataset``: the sidecar's digest matches the file); else only
+    the file name."""
     path = Path(path)
-    origin: dict = {"file": path.name, "stage": None, "kind": None, "created": None}
-    sidecar = path.with_suffix(".json")
+    origin: dict = {"file": path.name, "stage": None, "kind": None, "created": None, "sha256": None}
     try:
-        if sidecar.is_symlink() or not sidecar.is_file() or sidecar.stat().st_size > MAX_SIDECAR_BYTES:
+        if path.with_suffix(".json").is_symlink():
             return origin
-        meta = json.loads(sidecar.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        meta = dataset.load_sidecar(path)
+    except (DataError, OSError, ValueError):
         return origin
-    if not isinstance(meta, dict) or meta.get("kind") not in ("frd", "spectra"):
+    if meta.get("kind") not in ("frd", "spectra"):
         return origin
     stage, created = meta.get("stage"), meta.get("created")
     origin["stage"] = stage if isinstance(stage, str) else None
     origin["kind"] = meta["kind"]
     if isinstance(created, (int, float)) and not isinstance(created, bool):
         origin["created"] = created
+    origin["sha256"] = meta.get(dataset.DIGEST_KEY)
     return origin
 
 

@@ -8,7 +8,9 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
+pytestmark = pytest.mark.slow  # every test runs the CLI as a subprocess
 
 def _run(*args: str, cwd) -> subprocess.CompletedProcess:
     return subprocess.run(
@@ -52,7 +54,7 @@ def test_readme_example_end_to_end(tmp_path):
     )
     assert abs(pct - expected) < 0.051
     assert "stability (optimized): stable" in res.stdout
-    no_sidecar = {"stage": None, "kind": None, "created": None}  # the example has no measurement sidecars
+    no_sidecar = {"stage": None, "kind": None, "created": None, "sha256": None}  # no sidecars
     assert data["provenance"] == {
         "frd": [{"file": "frd.npz", **no_sidecar}],
         "spectra": {"file": "spectra.npz", **no_sidecar},

@@ -2,25 +2,26 @@
 (an 8-region scan), and the dataset files they produce.
 
 A dataset is a ``.npz`` in the foundation's format plus a JSON sidecar (same name, ``.json``)
-saying how it was measured. Both are written atomically (temporary file, then rename).
+saying how it was measured, published as one unit (see ``stagehil.dataset``).
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from stagehil import dataset
 from stagehil.axes import AXES
-from stagehil.datafile import write_json_atomic
+from stagehil.dataset import publish_dataset
 from stagehil.frd import FRD
 from stagehil.measure.client import StageClient, StageError, experiment_name
-from stagehil.measure.excitation import MultisineSpec, default_frd_experiments
+from stagehil.measure.excitation import default_frd_experiments
 from stagehil.measure.frd import FRDEstimate, estimate_frd
 from stagehil.measure.spectra import scan_spectra
+from stagehil.multisine import MultisineSpec
 from stagehil.spectra import Spectra
 
 SCAN_DETREND = "linear"  # see stagehil.measure.spectra: the quasi-static trend is not the filters' job
@@ -139,8 +140,8 @@ def measure_dataset(
     """One measurement job, as the CLI and the measurement service run it: measure ``kind``
     (``frd``: the default orthogonal multisines, no design; ``spectra``: a scan with ``design``'s
     filters or none), then write ``<directory>/<name>.npz`` and its sidecar. Returns the path and
-    the measurement. Raises StageError (the stage), ValueError (the estimation), OSError (writing);
-    nothing is written unless the measurement succeeded."""
+    the measurement. Raises StageError (the stage), ValueError (the estimation), DatasetWriteError
+    (writing); nothing is written unless the measurement succeeded."""
     if kind == "frd":
         if design is not None:
             raise ValueError("the FRD is measured without filters (G excludes F): no design")
@@ -153,19 +154,23 @@ def measure_dataset(
         data = result.spectra
     else:
         raise ValueError(f"measurement kind must be 'frd' or 'spectra', got {kind!r}")
-    return write_dataset(directory, name, data, result.sidecar(client.stage_id)), result
+    try:
+        path = write_dataset(directory, name, data, result.sidecar(client.stage_id))
+    except (OSError, ValueError) as exc:
+        raise DatasetWriteError(f"could not write the dataset {name!r} in {directory}: {exc}") from exc
+    return path, result
+
+
+class DatasetWriteError(RuntimeError):
+    """The measurement succeeded but its dataset could not be written (disk, name, permissions)."""
 
 
 def write_dataset(directory: Path, name: str, obj: FRD | Spectra, sidecar: dict) -> Path:
-    """Write ``<directory>/<name>.npz`` and its ``.json`` sidecar atomically; returns the npz path."""
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"{name}.npz"
-    obj.save(path)
-    write_json_atomic(path.with_suffix(".json"), {**sidecar, "file": path.name, "created": time.time()})
-    return path
+    """Publish ``<directory>/<name>.npz`` and its ``.json`` sidecar (``stagehil.dataset``: the npz
+    first, then the sidecar carrying its sha256); returns the npz path."""
+    return publish_dataset(directory, name, obj, sidecar)
 
 
 def load_sidecar(path: Path) -> dict:
-    """The sidecar of a dataset ``.npz``."""
-    return json.loads(Path(path).with_suffix(".json").read_text())
+    """The sidecar of a dataset ``.npz``, verified against the npz's digest (DataError otherwise)."""
+    return dataset.load_sidecar(path)

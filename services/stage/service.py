@@ -29,11 +29,11 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from stagehil import bus
+from stagehil import bus, formats
 from stagehil.axes import AXES
 from stagehil.discrete import discretize
 from stagehil.filters import FilterBank
-from stagehil.measure.excitation import MultisineSpec
+from stagehil.multisine import MultisineSpec
 from stagehil.stage.model import closed_loop_matrix
 from stagehil.stage.publisher import SignalPublisher
 from stagehil.stage.runner import FmuError, LoopBatch, RunStats, StageLoop, filter_state_space
@@ -41,7 +41,6 @@ from stagehil.stage.trajectory import Plan, disturbance_period_s, hold_plan, syn
 
 log = logging.getLogger(__name__)
 COMMANDS = ("scan", "excite", "filter", "status")
-DESIGN_FORMAT = "stagehil.design/1"
 MAX_EXPERIMENT_S = 600.0  # default cap of one experiment's stage time (s)
 MAX_EXCITATION = 1e-2  # default cap of a multisine's peak per axis (m or rad, error units)
 MAX_NAME_LENGTH = 200
@@ -265,33 +264,16 @@ class StageService:
             raise ValueError(f"'force' must be true or false, got {force!r}")
         bank, design = None, None
         if not clear:
-            if request.get("format") != DESIGN_FORMAT:
+            if request.get("format") != formats.DESIGN:
                 return {
                     "ok": False,
-                    "error": f"filter refused: expected a design result (format {DESIGN_FORMAT}) "
+                    "error": f"filter refused: expected a design result (format {formats.DESIGN}) "
                     'or {"clear": true}',
                 }
-            stability = request.get("stability")
-            cert = stability.get("optimized") if isinstance(stability, dict) else None
-            if not isinstance(cert, dict) or not isinstance(cert.get("verdict"), str):
-                raise ValueError(
-                    "'stability' must be an object with 'optimized': {'verdict': ...} "
-                    "(the certificate of the design's optimized filters)"
-                )
-            filters = request.get("filters")
-            if not isinstance(filters, dict) or not isinstance(filters.get("optimized"), dict):
-                raise ValueError("'filters' must be an object with 'optimized': <a stagehil.filterbank/1>")
-            if cert["verdict"] != "stable":
-                reason = cert.get("reason") or "no reason given"
-                return {
-                    "ok": False,
-                    "error": f"filter refused: the design's certificate is {cert['verdict']!r}, not "
-                    f"'stable' ({reason})",
-                }
             try:
-                bank = FilterBank.from_json(filters["optimized"])
-            except (ValueError, KeyError, TypeError) as exc:
-                raise ValueError(f"'filters.optimized' is not a valid stagehil.filterbank/1: {exc}") from None
+                bank = formats.read_design(request, "optimized")
+            except formats.UncertifiedBankError as exc:
+                return {"ok": False, "error": f"filter refused: {exc}"}
             unknown = [a for a in bank.axes if a not in AXES]
             if unknown:
                 raise ValueError(f"'filters.optimized' has axes {unknown} that this stage does not have")
