@@ -444,22 +444,28 @@ def _probe(endpoint: str) -> str | None:
 
 
 def unreachable_endpoints(session, connect: Sequence[str], wait_s: float = 3.0) -> dict[str, str]:
-    """The ``connect`` endpoints through which no link was established within ``wait_s`` s, each
-    with the reason (e.g. ``Connection refused``). Zenoh keeps retrying them in the background."""
+    """The ``connect`` endpoints through which no link is established, each with the reason: a
+    TCP endpoint that refuses a plain connection is reported at once (e.g. ``Connection
+    refused``), any other gets ``wait_s`` s for its link. Zenoh keeps retrying them all."""
     import time
 
+    out: dict[str, str] = {}
     deadline = time.monotonic() + wait_s
     while True:
         linked = {str(link.dst) for link in session.info.links()}
-        missing = [e for e in connect if _locator(e) not in linked]
-        if not missing or time.monotonic() >= deadline:
+        missing = [e for e in connect if _locator(e) not in linked and e not in out]
+        for endpoint in missing:
+            if (reason := _probe(endpoint)) is not None:
+                out[endpoint] = reason
+        missing = [e for e in missing if e not in out]
+        if not missing:
+            return out
+        if time.monotonic() >= deadline:
             break
         time.sleep(0.1)
-    out = {}
     for endpoint in missing:
-        reason = _probe(endpoint)
-        if reason is not None or not _locator(endpoint).startswith("tcp/"):
-            out[endpoint] = reason or f"no link established within {wait_s:g} s"
+        if not _locator(endpoint).startswith("tcp/"):  # a TCP endpoint that accepts may still link
+            out[endpoint] = f"no link established within {wait_s:g} s"
     return out
 
 
