@@ -100,12 +100,14 @@ def test_unreachable_endpoints_and_unreachable_services_are_reported(tmp_path):
     alone = start_service(*serve, log_path=tmp_path / "alone.log")
     listen = f"tcp/127.0.0.1:{free_port()}"
     unlinked = start_service(*serve, "--connect", dead, "--listen", listen, log_path=tmp_path / "dead.log")
+    lonely_stage = start_service("stage", "run", "--id", "w", log_path=tmp_path / "stage.log")
     try:
         what = "measurement service of stage q"
         _wait_log(tmp_path / "alone.log", f"{what}: no listen and no connect endpoint: no other process")
         _wait_log(tmp_path / "dead.log", f"{what}: cannot reach connect endpoint {dead}: Connection refused")
+        _wait_log(tmp_path / "stage.log", "stage w: no listen and no connect endpoint: no other process")
     finally:
-        stop_all([alone, unlinked])
+        stop_all([alone, unlinked, lonely_stage])
 
 
 def test_a_sigkilled_stage_is_reported_gone_within_3_s(tmp_path):
