@@ -5,7 +5,8 @@ and N copies of the README's example subscriber (``examples/bus_subscriber.py``,
 processes, all fast), runs one excitation experiment of ``--seconds`` of stage time and prints, per
 subscriber, the throughput (samples received per wall second, between its first and last batch),
 the loss (batches missing from its ``seq`` sequence or the end record's count) and the latency
-(arrival minus the batch's ``wall_time``) p50/p99.
+(arrival minus the batch's ``wall_time``) p50/p99; finally how long after a SIGSTOP the stage's
+liveliness token disappears (the bus lease).
 
 Run: ``python benchmarks/bench_bus.py [--seconds 5] [--subscribers 1 4 16]``. On a loaded machine
 the figures are pessimistic (every subscriber is a Python process on the same cores as the stage).
@@ -114,6 +115,22 @@ def _run(paced: bool, counts: list[int], seconds: int) -> None:
                     p50, p99 = r["latency_p50_ms"], r["latency_p99_ms"]
                     told = "  (told: link lost)" if r["lost_link"] else ""
                     print(f"  {i:>3} {rate:>10.0f} {lost:>5d} {p50:>8.1f} {p99:>8.1f}{told}")
+            if paced:  # last: how long a stopped (SIGSTOP) stage's token outlives it
+                gone: list[float] = []
+                token = session.liveliness().declare_subscriber(
+                    bus.stage_key("bench"),
+                    lambda s: gone.append(time.monotonic()) if s.kind == zenoh.SampleKind.DELETE else None,
+                )
+                time.sleep(1.0)
+                stage.send_signal(signal.SIGSTOP)
+                stopped = time.monotonic()
+                while not gone and time.monotonic() - stopped < 30:
+                    time.sleep(0.01)
+                stage.send_signal(signal.SIGCONT)
+                token.undeclare()
+                after = f"{gone[0] - stopped:.2f} s" if gone else "more than 30 s"
+                lease = f"lease {bus.LEASE_MS} ms"
+                print(f"a stopped stage (SIGSTOP): its liveliness token was gone after {after} ({lease})")
     finally:
         stage.send_signal(signal.SIGTERM)
         try:
