@@ -43,6 +43,7 @@ transport off (with it, a slow subscriber in another process on the same host lo
 silently once the publisher's 16 MB pool ran out), and a lease of ``LEASE_MS`` with
 ``KEEP_ALIVES`` keep-alives per lease: the other peers drop a session's links, and with them its
 liveliness tokens, once the lease *it announced* passed in silence (Zenoh's default is 10 s).
+Each link queues up to ``TX_QUEUE_BATCHES`` batches of data (Zenoh's default is 2).
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ from stagehil.datafile import json_safe
 
 LEASE_MS = 2000  # a peer silent for this long is dead: its links and liveliness tokens are dropped
 KEEP_ALIVES = 4  # keep-alive messages per lease
+TX_QUEUE_BATCHES = 16  # Zenoh batches (<= 64 KB each) queued per link for data-priority messages
 SIGNALS_FORMAT = formats.SIGNALS
 EXPERIMENT_FORMAT = formats.EXPERIMENT
 EXPERIMENT_STATES = ("done", "stopped", "failed")
@@ -129,6 +131,9 @@ def zenoh_config(
     cfg.insert_json5("transport/shared_memory/enabled", "false")
     cfg.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
     cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES))
+    # room for ~0.5 s of 10 kHz batches per link (Zenoh's default: 2 batches), so that a paced
+    # stage whose sending thread is briefly starved of CPU does not drop for its fast subscribers
+    cfg.insert_json5("transport/link/tx/queue/size/data", json.dumps(TX_QUEUE_BATCHES))
     return cfg
 
 
