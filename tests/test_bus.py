@@ -39,6 +39,52 @@ def test_signals_codec_decodes_with_plain_numpy():
         bus.decode_signals(payload, b"\xff")
 
 
+def test_wall_time_round_trip_and_refusal():
+    data = np.zeros((3, len(bus.COLUMNS)))
+    payload, attachment = bus.encode_signals(bus.SignalBatch("s1", 1, "e", data, wall_time=1.8e9 + 0.25))
+    assert json.loads(attachment)["wall_time"] == 1.8e9 + 0.25
+    assert bus.decode_signals(payload, attachment).wall_time == 1.8e9 + 0.25
+    meta = json.loads(attachment)
+    for bad in ("now", True, float("nan")):
+        with pytest.raises(ValueError, match="'wall_time' must be a number"):
+            bus.decode_signals(payload, json.dumps({**meta, "wall_time": bad}).encode())
+    del meta["wall_time"]  # optional: a batch without it decodes with wall_time None
+    assert bus.decode_signals(payload, json.dumps(meta).encode()).wall_time is None
+
+
+def test_every_queryable_answers_through_one_helper(caplog):
+    """``bus.answer_query``: a refusal for bad JSON or a ValueError, an internal error (logged)
+    for anything else, and for a reply that cannot be encoded; every query gets exactly one reply."""
+    import zenoh
+
+    def handle(request: dict) -> dict:
+        if request.get("boom"):
+            raise RuntimeError("boom")
+        if request.get("unencodable"):
+            return {"ok": True, "x": object()}
+        if "n" not in request:
+            raise ValueError("missing n")
+        return {"ok": True, "n": request["n"]}
+
+    log = logging.getLogger("test.answer")
+    with zenoh.open(bus.zenoh_config("peer")) as session:
+        q = session.declare_queryable("t/cmd/x", lambda query: bus.answer_query(query, "x", handle, log))
+
+        def ask(payload: bytes) -> list[dict]:
+            replies = session.get("t/cmd/x", payload=payload, timeout=5)
+            return [bus.decode_json(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+
+        assert ask(b'{"n": 3}') == [{"ok": True, "n": 3}]
+        assert ask(b"{}") == [{"ok": False, "error": "x: missing n"}]
+        assert ask(b"[") == [{"ok": False, "error": ask(b"[")[0]["error"]}]
+        assert ask(b"[")[0]["error"].startswith("x: x request is not valid JSON")
+        assert ask(b'{"boom": true}') == [{"ok": False, "error": "x: internal error: RuntimeError('boom')"}]
+        (reply,) = ask(b'{"unencodable": true}')
+        assert reply["ok"] is False and reply["error"].startswith("x: internal error: reply not encodable")
+        q.undeclare()
+    assert any("x reply not encodable" in r.getMessage() and r.exc_info for r in caplog.records)
+
+
 @pytest.mark.parametrize(
     ("change", "match"),
     [
@@ -153,7 +199,7 @@ def test_paced_publisher_drops_and_counts_while_the_network_is_stuck():
     consume, submit still returns; what does not fit the queue is dropped and counted, and the
     sequence numbers show the gap."""
     import zenoh
-    from stagehil.stage.service import SignalPublisher
+    from stagehil.stage.publisher import SignalPublisher
 
     n = 2000
     with zenoh.open(bus.zenoh_config("peer")) as session:
@@ -182,7 +228,8 @@ def test_paced_publisher_drops_and_counts_while_the_network_is_stuck():
     assert seqs == sorted(seqs) and seqs[0] == 0
     gaps = int(np.sum(np.diff(seqs) - 1)) + (n - 1 - seqs[-1])  # inner gaps + the missing tail
     assert gaps == pub.dropped  # every drop is visible in seq
-    assert sub.batches[-1].dropped > 0
+    # each batch says how many were dropped before it (here: every gap before its seq)
+    assert [b.dropped for b in sub.batches] == [b.seq - i for i, b in enumerate(sub.batches)]
 
 
 @pytest.mark.slow
@@ -190,7 +237,7 @@ def test_free_running_publisher_waits_and_loses_nothing():
     """block=True (free-running stage): submit waits while the subscriber is stuck (backpressure),
     nothing is dropped, and the end record arrives after every batch."""
     import zenoh
-    from stagehil.stage.service import SignalPublisher
+    from stagehil.stage.publisher import SignalPublisher
 
     n = 1000
     with zenoh.open(bus.zenoh_config("peer")) as session:
@@ -230,7 +277,7 @@ def test_closing_a_stuck_publisher_is_quiet_and_prompt(caplog):
     """close() with a full queue and the thread stuck in the network: it gives up after its
     timeout, counts what was not delivered, and logs no traceback."""
     import zenoh
-    from stagehil.stage.service import SignalPublisher
+    from stagehil.stage.publisher import SignalPublisher
 
     with zenoh.open(bus.zenoh_config("peer")) as session:
         sub = _StuckSubscriber(session, "stuck")
@@ -286,7 +333,9 @@ class _FakeStage:
         def handle(query) -> None:
             request = bus.decode_json(query.payload.to_bytes() if query.payload is not None else None)
             self.requests.append(request)
-            answer = {"ok": True, "rate_hz": 5000.0}
+            names = [r["experiment"] for r in self.requests if "experiment" in r]
+            history = [{"id": n, "state": "running"} for n in names]
+            answer = {"ok": True, "rate_hz": 5000.0, "history": history}
             if command == "scan":
                 answer = {"ok": True, "experiment": request["experiment"], "samples": 100}
             query.reply(query.key_expr, bus.encode_json(answer))
@@ -311,9 +360,9 @@ def test_client_gives_up_when_the_stage_disappears_and_forgets_the_experiment():
         try:
             threading.Timer(1.0, lambda: (stage.token.undeclare(), setattr(stage, "token", None))).start()
             t0 = time.monotonic()
-            with pytest.raises(StageError, match="stage ghost disappeared during scan-[0-9a-f]{12}"):
+            with pytest.raises(StageError, match="stage ghost is gone during scan-[0-9a-f]{12}"):
                 client.run("scan", {}, timeout_s=60)
-            assert time.monotonic() - t0 < 30  # the stall check, not the overall timeout
+            assert time.monotonic() - t0 < 30  # the token, not the overall timeout
             assert client._pending == {}  # nothing kept
             assert stage.requests[0]["experiment"].startswith("scan-")
         finally:
