@@ -86,6 +86,7 @@ def run_design_job(
     from stagehil.design.config import ConfigError, config_from_dict
     from stagehil.design.engine import design
     from stagehil.design.inputs import check_inputs
+    from stagehil.provenance import design_provenance
 
     store = Store(data_dir)
     try:
@@ -122,11 +123,12 @@ def run_design_job(
             store.finish_job(job_id, "failed", error=f"internal error: {exc!r}")
             return "failed"
         state = "done" if result.ok else "failed"
+        provenance = design_provenance([p for p, _ in frds], spectra[0])  # as stagehil design records it
         store.finish_job(
             job_id,
             state,
             error=None if result.ok else result.ccp.message,
-            result=result.to_json(),
+            result={**result.to_json(), "provenance": provenance},
             engine_s=result.elapsed_s,
         )
         return state

@@ -255,6 +255,9 @@ class DeployIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     design: DesignId
     which: Which = "optimized"
+    force: bool = Field(
+        False, description="install even if the design was made for other axes or from another stage's data"
+    )
 
 
 class ClearIn(BaseModel):

@@ -213,6 +213,9 @@ def test_a_design_job_streams_to_done_and_equals_the_engine_run_in_process(api, 
         local["metrics"]["optimized"]["fro_integral"], rel=1e-6
     )
     assert 0 < job["engine_s"] == result["elapsed_s"]
+    assert (
+        result["provenance"]["stages"] == [] and result["provenance"]["spectra"]["stage"] is None
+    )  # uploads
 
 
 def test_each_filter_format_equals_the_librarys_export(api, done_design):

@@ -132,11 +132,14 @@ def test_measure_design_deploy_and_scan_again_through_the_api(tmp_path):
         result = client.get(f"/designs/{job['id']}").json()["result"]
         assert result["stability"]["optimized"]["verdict"] == "stable", result["stability"]["optimized"]
         bank = FilterBank.from_json(result["filters"]["optimized"])
+        assert result["provenance"]["stages"] == [STAGE]  # from the measured datasets' sidecars
 
         deployed = client.post(f"/stages/{STAGE}/filter", json={"design": job["id"], "which": "optimized"})
         assert deployed.status_code == 200, deployed.text
         assert FilterBank.from_json(deployed.json()["filter"]) == bank
-        assert FilterBank.from_json(_stage_entry(client)["stage"]["status"]["filter"]) == bank
+        status = _stage_entry(client)["stage"]["status"]
+        assert FilterBank.from_json(status["filter"]) == bank
+        assert status["design"]["provenance"] == result["provenance"] and not status["design"]["forced"]
 
         _, scan1 = _measure(client, {"kind": "spectra", "design": job["id"]})
         assert FilterBank.from_json(scan1["sidecar"]["filter"]) == bank

@@ -164,6 +164,8 @@ def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> Deployment
                 "filters": {**result["filters"], "optimized": result["filters"]["initial"]},
                 "stability": {**result["stability"], "optimized": result["stability"]["initial"]},
             }
+        if body.force:
+            payload = {**payload, "force": True}
     _require_alive(svc, stage_id)
     try:
         reply = zstages.send_filter(svc.session, stage_id, payload, FILTER_TIMEOUT_S)
