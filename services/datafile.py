@@ -347,9 +347,13 @@ def save_container(
     values: np.ndarray,
     rows: Sequence[str],
     cols: Sequence[str],
+    extra: dict[str, np.ndarray] | None = None,
 ) -> None:
-    """Write a container to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically."""
+    """Write a container to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically; ``extra`` arrays
+    (e.g. a spectra dataset's scan record) go into the ``.npz`` too and are refused for other formats."""
     path = Path(path)
+    if extra and suffix_of(path) != ".npz":
+        raise DataError(f"{path}: only a .npz file can hold {sorted(extra)}")
     if suffix_of(path) == ".csv":
         write_csv(path, freq_hz, values, rows, cols, sep=layout.csv_sep)
         return
@@ -360,6 +364,7 @@ def save_container(
             layout.values_key: values,
             layout.rows_key: np.array(rows),
             layout.cols_key: np.array(cols),
+            **(extra or {}),
         },
     )
 

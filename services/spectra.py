@@ -94,9 +94,10 @@ class Spectra:
             )
         return Spectra(self.freq_hz[keep], self.spectra[keep], self.outputs, self.regions, self.source)
 
-    def save(self, path: Path | str) -> None:
-        """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically."""
-        save_container(path, LAYOUT, self.freq_hz, self.spectra, self.outputs, self.regions)
+    def save(self, path: Path | str, extra: dict[str, np.ndarray] | None = None) -> None:
+        """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically; ``extra`` arrays (``.npz``
+        only) are stored beside, e.g. the scan record of ``stagehil.design.timedomain.ScanRecord``."""
+        save_container(path, LAYOUT, self.freq_hz, self.spectra, self.outputs, self.regions, extra)
 
     @classmethod
     def load(cls, path: Path | str) -> Spectra:

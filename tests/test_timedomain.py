@@ -1,0 +1,161 @@
+"""Time-domain prediction of a filtered scan, checked against a python-control simulation of the
+stage's exact discrete loop (an independent code path: state space in the time domain vs the
+FRD on DFT bins)."""
+
+from __future__ import annotations
+
+import math
+
+import control
+import numpy as np
+import pytest
+from stagehil.axes import AXES
+from stagehil.bus import PHASES
+from stagehil.datafile import DataError
+from stagehil.design.timedomain import ScanPredictor, ScanRecord, load_scan_record, predict_scan
+from stagehil.discrete import discretize
+from stagehil.filters import FilterBank, Resonance
+from stagehil.frd import FRD
+from stagehil.spectra import Spectra
+from stagehil.stage.controller import design_controller
+from stagehil.stage.model import closed_loop_matrix, load_stage_params, plant_discrete, sampled_open_loop
+from stagehil.stage.runner import filter_state_space
+
+RATE = 5000.0
+PARAMS = load_stage_params()
+CONTROLLER = design_controller(PARAMS, RATE)
+
+
+def _exact_frd() -> FRD:
+    f = np.concatenate([np.arange(0.05, 20.0, 0.05), np.logspace(np.log10(20.0), np.log10(2400.0), 600)[1:]])
+    return FRD(f, sampled_open_loop(PARAMS, f, RATE, CONTROLLER), AXES, AXES, source="exact G")
+
+
+def _open_loop_ss() -> control.StateSpace:
+    """``G`` (u_G -> y) of the runner's loop: ZOH plant after the discrete controller, dt = 1 / RATE."""
+    Ad, Bd, Cp, _ = plant_discrete(PARAMS, 1.0 / RATE)
+    Bp = Bd[:, :6]
+    Ac, Bc, Cc, Dc = CONTROLLER.state_space()
+    n_p, n_c = Ad.shape[0], Ac.shape[0]
+    A = np.block([[Ad, Bp @ Cc], [np.zeros((n_c, n_p)), Ac]])
+    B = np.vstack([Bp @ Dc, Bc])
+    C = np.hstack([Cp, np.zeros((6, n_c))])
+    return control.ss(A, B, C, np.zeros((6, 6)), 1.0 / RATE)
+
+
+def _bank(zeta: float) -> FilterBank:
+    def peak(f: float, gain: float) -> Resonance:
+        return Resonance(f, zeta, rho1=2 * zeta * 2 * math.pi * f * gain, rho2=0.0)
+
+    return FilterBank(
+        {"x": [peak(3.1, 1.5), peak(8.0, 1.0)], "z": [peak(5.7, 1.5)], "theta_y": [peak(4.0, 1.0)]}
+    )
+
+
+def _record(seed: int = 0) -> ScanRecord:
+    """A scan-like record: 8 regions of ramp / 1.5 s constant / ramp / step, large smooth transients
+    outside the constant phases, disturbance lines and noise everywhere (m / rad)."""
+    rng = np.random.default_rng(seed)
+    parts = [("idle", 0, 0.3)]
+    for r in range(1, 9):
+        parts += [("accelerate", r, 0.15), ("constant", r, 1.5), ("decelerate", r, 0.15), ("step", r, 0.5)]
+    region = np.concatenate([np.full(round(d * RATE), r) for _, r, d in parts])
+    phase = np.concatenate([np.full(round(d * RATE), PHASES.index(p)) for p, _, d in parts])
+    n = region.size
+    t = np.arange(n) / RATE
+    transient = np.where(phase != PHASES.index("constant"), 1.0, 0.0)
+    transient = np.convolve(transient, np.hanning(501) / 250.0, mode="same")
+    e = np.empty((n, 6))
+    for j in range(6):
+        lines = sum(
+            a * np.sin(2 * np.pi * f * t + rng.uniform(0, 2 * np.pi))
+            for f, a in ((3.1, 20e-9), (5.7, 15e-9), (8.0, 10e-9), (12.4, 5e-9))
+        )
+        e[:, j] = lines + 80e-9 * transient * rng.normal() + 2e-9 * rng.normal(size=n)
+    return ScanRecord(RATE, e, region, phase, AXES, window_s=1.0, detrend="linear", t0_s=12.0)
+
+
+def _simulate(record: ScanRecord, bank: FilterBank) -> np.ndarray:
+    """``e1 = (I + G F)^-1 (I + G) e0`` simulated in the time domain, every state starting at zero."""
+    G = _open_loop_ss()
+    F = control.ss(*filter_state_space(discretize(bank, RATE)), 1.0 / RATE)
+    eye = control.ss(np.zeros((0, 0)), np.zeros((0, 6)), np.zeros((6, 0)), np.eye(6), 1.0 / RATE)
+    sys = control.feedback(eye, G * F) * (eye + G)
+    resp = control.forced_response(sys, U=record.error.T)
+    return np.asarray(resp.outputs).T
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("zeta", [0.05, 0.01])
+def test_prediction_matches_time_domain_simulation(zeta: float) -> None:
+    record, bank = _record(), _bank(zeta)
+    radius = np.max(
+        np.abs(
+            np.linalg.eigvals(
+                closed_loop_matrix(PARAMS, RATE, CONTROLLER, filter_state_space(discretize(bank, RATE)))
+            )
+        )
+    )
+    assert radius < 1.0  # a stable loop (else neither path means anything)
+    predictor = ScanPredictor(record, _exact_frd())
+    e1, _ = predictor.filtered_error(bank)
+    reference = _simulate(record, bank)
+    scale = np.max(np.abs(reference), axis=0)
+    assert (
+        np.max(np.abs(e1 - reference) / scale) < 1e-4
+    )  # measured here: 5e-7 (zeta 0.05), 7e-6 (zeta 0.01): FRD interpolation
+    assert np.max(np.abs(e1[:, [1, 2, 4]] - record.error[:, [1, 2, 4]])) < 0.2 * np.max(np.abs(record.error))
+    pred = predictor.predict(bank)
+    sim = record.spectra(reference)
+    w = predictor.w
+    fig_sim = 100 * np.sqrt(
+        np.sum(np.abs(sim.spectra / w[None, :, None]) ** 2)
+        / np.sum(np.abs(predictor.E0.spectra / w[None, :, None]) ** 2)
+    )
+    assert abs(pred.figure - fig_sim) < 0.05  # points of %
+    for i, a in enumerate(AXES):
+        p0 = np.sum(np.abs(predictor.E0.spectra[:, i]) ** 2)
+        assert abs(pred.per_axis[a] - 100 * np.sqrt(np.sum(np.abs(sim.spectra[:, i]) ** 2) / p0)) < 0.05
+    assert pred.per_axis["y"] == pytest.approx(100.0, abs=0.5)  # unfiltered, weakly coupled axis
+
+
+def test_no_filter_is_the_record() -> None:
+    record = _record(1)
+    pred = predict_scan(record, _exact_frd(), None)
+    assert pred.figure == pytest.approx(100.0, abs=1e-9)
+    assert all(v == pytest.approx(100.0, abs=1e-9) for v in pred.per_axis.values())
+    empty = ScanPredictor(record, _exact_frd()).predict(FilterBank({}))
+    assert empty.figure == pytest.approx(100.0, abs=1e-9)
+
+
+def test_record_round_trip_in_spectra_npz(tmp_path) -> None:
+    record = _record(2)
+    spectra = record.spectra()
+    path = tmp_path / "scan.npz"
+    spectra.save(path, extra=record.to_arrays())
+    assert Spectra.load(path) == spectra
+    back = load_scan_record(path)
+    assert back is not None
+    np.testing.assert_array_equal(back.region, record.region)
+    np.testing.assert_array_equal(back.phase, record.phase)
+    np.testing.assert_allclose(back.error, record.error, rtol=1e-6, atol=1e-15)  # float32 storage
+    assert (back.window_s, back.detrend, back.t0_s, back.outputs) == (1.0, "linear", 12.0, AXES)
+    np.testing.assert_allclose(
+        back.spectra().spectra, spectra.spectra, rtol=1e-5, atol=1e-6 * np.abs(spectra.spectra).max()
+    )
+    plain = tmp_path / "plain.npz"
+    spectra.save(plain)
+    assert load_scan_record(plain) is None
+
+
+def test_bad_record_is_refused() -> None:
+    record = _record(3)
+    arrays = record.to_arrays()
+    arrays["scan_label_start"] = arrays["scan_label_start"][::-1]
+    with pytest.raises(DataError, match="scan_label_start"):
+        ScanRecord.from_arrays(arrays, "bad.npz")
+    with pytest.raises(DataError, match="scan_error must be"):
+        ScanRecord(RATE, record.error[:, :3], record.region, record.phase, AXES, 1.0, "linear")
+    frd = _exact_frd().select(["x", "y", "theta_z", "z", "theta_y", "theta_x"])
+    with pytest.raises(DataError, match="differ from the FRD outputs"):
+        ScanPredictor(record, frd)
