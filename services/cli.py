@@ -174,10 +174,11 @@ def _cmd_measure(args: argparse.Namespace) -> int:
             client.wait_alive(args.wait)
             if args.measure_command == "frd":
                 result = measure_frd(client, default_frd_experiments(), args.timeout)
-                obj, sidecar = result.estimate.frd, result.sidecar(args.stage)
+                obj, sidecar, record = result.estimate.frd, result.sidecar(args.stage), None
             else:
                 result = measure_spectra(client, design, args.timeout)
                 obj, sidecar = result.spectra, result.sidecar(args.stage)
+                record = result.record
         except StageError as exc:
             return _error(cmd, exc, 1)
         except ValueError as exc:  # the estimation refused the data (ill-conditioned, a gap, ...)
@@ -187,7 +188,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
         finally:
             client.close()
     try:
-        path = write_dataset(out.parent, out.stem, obj, sidecar)
+        path = write_dataset(out.parent, out.stem, obj, sidecar, record)
     except OSError as exc:
         return _error(cmd, f"--out {out}: could not write the dataset: {exc}", 1)
     print(f"{args.measure_command}: {result.stage_s:.1f} s stage time, {result.wall_s:.1f} s wall -> {path}")

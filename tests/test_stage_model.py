@@ -58,11 +58,12 @@ def test_scan_regions_inside_the_stroke():
     regions = P.scan.regions()
     assert [r.index for r in regions] == list(range(1, 9))
     assert len({(round(r.x_start, 9), r.y) for r in regions}) == 8
+    assert P.scan.window_s <= P.scan.region_length / P.scan.velocity
     for r in regions:
         assert P.stroke_x[0] <= r.x_start < r.x_end <= P.stroke_x[1]
         assert P.stroke_y[0] <= r.y <= P.stroke_y[1]
         assert math.isclose(r.x_end - r.x_start, P.scan.region_length)
-    assert regions[0].y == regions[3].y != regions[4].y
+    assert len({r.y for r in regions}) == 8  # 8 rows of one column (stage.toml: why)
 
 
 def test_mass_matrix_cog_coupling_and_kinetic_energy():

@@ -63,10 +63,10 @@ def test_constant_phases_scan_each_region_at_scan_velocity(plan):
         # the constant phase covers the region (and a run-in before it)
         assert x[0] <= reg.x_start + 1e-12 and abs(x[-1] - reg.x_end) <= v / RATE + 1e-12
         assert x[0] == pytest.approx(reg.x_start - ScanProfile().run_in_s * v, abs=v / RATE)
-    # geometry as stage.toml: rows y -0.2, 0.2; column centres -0.6 .. 0.6; 0.3 m long
-    assert [r.y for r in regions] == [-0.2] * 4 + [0.2] * 4
-    assert [0.5 * (r.x_start + r.x_end) for r in regions] == pytest.approx([-0.6, -0.2, 0.2, 0.6] * 2)
-    assert all(r.x_end - r.x_start == pytest.approx(0.3) for r in regions)
+    # geometry as stage.toml: 8 rows y -0.35 .. 0.35 of one column centred at 0; 1.0 m long
+    assert [r.y for r in regions] == pytest.approx([-0.35, -0.25, -0.15, -0.05, 0.05, 0.15, 0.25, 0.35])
+    assert [0.5 * (r.x_start + r.x_end) for r in regions] == pytest.approx([0.0] * 8)
+    assert all(r.x_end - r.x_start == pytest.approx(1.0) for r in regions)
 
 
 def test_position_velocity_continuous_and_acceleration_consistent(plan):

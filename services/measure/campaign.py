@@ -16,12 +16,14 @@ from pathlib import Path
 import numpy as np
 from stagehil.axes import AXES
 from stagehil.datafile import write_json_atomic
+from stagehil.design.timedomain import ScanRecord
 from stagehil.frd import FRD
 from stagehil.measure.client import StageClient, StageError, experiment_name
 from stagehil.measure.excitation import MultisineSpec
 from stagehil.measure.frd import FRDEstimate, estimate_frd
 from stagehil.measure.spectra import scan_spectra
 from stagehil.spectra import Spectra
+from stagehil.stage.model import load_stage_params
 
 SCAN_DETREND = "linear"  # see stagehil.measure.spectra: the quasi-static trend is not the filters' job
 
@@ -58,8 +60,10 @@ class SpectraMeasurement:
     filter: dict | None  # the filter bank the stage ran the scan with (its end record; None = none)
     stage_s: float
     wall_s: float
+    record: ScanRecord | None = None  # the scan's whole error record (stored in the npz: scan_*)
 
     def sidecar(self, stage: str) -> dict:
+        window_s = self.record.window_s if self.record is not None else 0.5
         return {
             "kind": "spectra",
             "stage": stage,
@@ -70,8 +74,12 @@ class SpectraMeasurement:
             "outputs": list(self.spectra.outputs),
             "rms_time": self.rms.tolist(),
             "filter": self.filter,
-            "window": "rectangular, last 0.5 s of each region's constant-velocity segment",
+            "window": f"rectangular, last {window_s:g} s of each region's constant-velocity segment",
+            "window_s": window_s,
             "detrend": SCAN_DETREND,
+            "scan_record": None
+            if self.record is None
+            else {"samples": self.record.n, "rate_hz": self.record.rate_hz, "t0_s": self.record.t0_s},
         }
 
 
@@ -97,9 +105,11 @@ def measure_spectra(
     design: dict | None = None,
     timeout_s: float = 600.0,
     freq_hz: np.ndarray | None = None,
+    window_s: float | None = None,
 ) -> SpectraMeasurement:
     """Scan the 8 regions (after installing ``design``'s filters, or clearing them) and return the
-    error spectra of the last 0.5 s of each region.
+    error spectra of the last ``window_s`` (default ``stage.toml [scan] window_s``) of each region,
+    with the scan's whole error record (for the time-domain prediction of a design).
 
     The sidecar's ``filter`` is the bank the stage says it ran the scan with (its end-of-experiment
     record); if that is not the bank installed here (another client changed it in between), the
@@ -113,11 +123,29 @@ def measure_spectra(
             f"installed for it (changed by another client in between): {_describe(data.filter)} instead "
             f"of {_describe(installed)}"
         )
+    if window_s is None:
+        window_s = load_stage_params().scan.window_s
     spectra, rms = scan_spectra(
-        data.t, data.error, data.region, data.phase, data.rate_hz, freq_hz=freq_hz, detrend=SCAN_DETREND
+        data.t,
+        data.error,
+        data.region,
+        data.phase,
+        data.rate_hz,
+        freq_hz=freq_hz,
+        last_s=window_s,
+        detrend=SCAN_DETREND,
+    )
+    record = ScanRecord(
+        data.rate_hz, data.error, data.region, data.phase, AXES, window_s, SCAN_DETREND, float(data.t[0])
     )
     return SpectraMeasurement(
-        spectra, rms, data.experiment, data.filter, data.t.size / data.rate_hz, time.perf_counter() - t0
+        spectra,
+        rms,
+        data.experiment,
+        data.filter,
+        data.t.size / data.rate_hz,
+        time.perf_counter() - t0,
+        record,
     )
 
 
@@ -128,12 +156,18 @@ def _describe(bank: dict | None) -> str:
     return "filters on " + ", ".join(f"{a} ({len(r)} resonances)" for a, r in axes.items())
 
 
-def write_dataset(directory: Path, name: str, obj: FRD | Spectra, sidecar: dict) -> Path:
-    """Write ``<directory>/<name>.npz`` and its ``.json`` sidecar atomically; returns the npz path."""
+def write_dataset(
+    directory: Path, name: str, obj: FRD | Spectra, sidecar: dict, record: ScanRecord | None = None
+) -> Path:
+    """Write ``<directory>/<name>.npz`` (with a spectra's scan ``record``, if given: the ``scan_*``
+    arrays) and its ``.json`` sidecar atomically; returns the npz path."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{name}.npz"
-    obj.save(path)
+    if record is not None:
+        obj.save(path, extra=record.to_arrays())
+    else:
+        obj.save(path)
     write_json_atomic(path.with_suffix(".json"), {**sidecar, "file": path.name, "created": time.time()})
     return path
 

@@ -202,7 +202,8 @@ class MeasureService:
                 else:
                     result = measure_spectra(self.client, job.design, self.timeout_s)
                     data = result.spectra
-                path = write_dataset(self.data_dir, job.name, data, result.sidecar(self.stage_id))
+                record = getattr(result, "record", None)  # spectra: the scan's error record
+                path = write_dataset(self.data_dir, job.name, data, result.sidecar(self.stage_id), record)
                 with self._lock:
                     job.summary = json_safe({"stage_s": result.stage_s, "wall_s": result.wall_s})
                     job.path, job.state = str(path), "done"

@@ -142,12 +142,14 @@ class ScanRegion:
 
 @dataclass(frozen=True, eq=False)
 class ScanGeometry:
-    """Scan velocity (m/s), region length (m), row y positions (m), column x-centres (m)."""
+    """Scan velocity (m/s), region length (m), row y positions (m), column x-centres (m), and the
+    measured window (s): the last ``window_s`` of each region's constant-velocity segment."""
 
     velocity: float
     region_length: float
     rows_y: np.ndarray
     columns_x: np.ndarray
+    window_s: float = 0.5
 
     def regions(self) -> tuple[ScanRegion, ...]:
         """The scan regions, numbered from 1 row-major (rows outer, columns inner)."""
@@ -256,7 +258,13 @@ def parse_stage_params(data: dict[str, Any], source: Path | None = None) -> Stag
         region_length=_positive(_get(scan_d, "region_length", "scan"), "scan.region_length"),
         rows_y=_ro(rows_y, rows_y.shape, "scan.rows_y"),
         columns_x=_ro(cols_x, cols_x.shape, "scan.columns_x"),
+        window_s=_positive(scan_d.get("window_s", 0.5), "scan.window_s"),
     )
+    if scan.window_s > scan.region_length / scan.velocity:
+        raise ValueError(
+            f"stage parameter 'scan.window_s' = {scan.window_s} s is longer than a region's "
+            f"constant-velocity travel (region_length / velocity = {scan.region_length / scan.velocity} s)"
+        )
 
     dist = _section(data, "disturbance")
     floor_d = _section(dist, "floor")

@@ -6,11 +6,10 @@ Scan (journal Fig. 2; geometry from ``stage.toml [scan]``): from the current pos
     accelerate   0 -> v along +x in accel_time_s, velocity 3 tau^2 - 2 tau^3 (acceleration continuous,
                  zero at both ends; peak 1.5 v / accel_time_s)
     constant     v, over a run-in of run_in_s * v before the region plus the region itself
-                 (region_length / v), so the last 0.5 s of the constant phase lie inside the region
-                 and start run_in_s + (region_length / v - 0.5) s after the acceleration ends.
-                 The region alone (0.6 s at 0.5 m/s) leaves only 0.1 s to settle; with the default
-                 run-in of 0.4 s the acceleration transient left at the window start (the slowest
-                 axis, theta_z at 20 Hz bandwidth) is below 1 % of the disturbance-driven error.
+                 (region_length / v), so the measured window (the last ``scan.window_s`` of the
+                 constant phase) lies inside the region and starts
+                 run_in_s + (region_length / v - window_s) s after the acceleration ends: 1.4 s with
+                 stage.toml's 1.0 m regions and 1.0 s windows (why: the comment of its [scan]).
     decelerate   v -> 0, mirror of the acceleration
     step         to the start of the next region's acceleration (all six axes), quintic
                  10 tau^3 - 15 tau^4 + 6 tau^5 (zero velocity and acceleration at both ends), duration
