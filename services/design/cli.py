@@ -11,7 +11,8 @@ import numpy as np
 from stagehil.datafile import DataError, unwritable_reason, write_json_atomic
 from stagehil.design.ccp import Iterate
 from stagehil.design.config import ConfigError, load_config
-from stagehil.design.engine import design
+from stagehil.design.engine import DesignResult, design
+from stagehil.design.timedomain import load_scan_record
 from stagehil.frd import FRD
 from stagehil.spectra import Spectra
 
@@ -25,6 +26,26 @@ def _progress(it: Iterate) -> None:
     )
 
 
+def prediction_table(result: DesignResult) -> str:
+    """The predicted figures of the optimized filters, per axis and overall (no filter = 100 %)."""
+    pred = result.prediction or {}
+    rows = [("steady state", pred.get("steady_state"))]
+    td = pred.get("time_domain")
+    rows.append(("time domain", td))
+    axes = result.axes
+    head = "predicted figure %".ljust(20) + "".join(a.rjust(9) for a in axes) + "overall".rjust(9)
+    lines = [head, "-" * len(head)]
+    for name, fig in rows:
+        if fig is None:
+            lines.append(name.ljust(20) + "(the spectra file has no scan record: not predicted)")
+            continue
+        cells = "".join(f"{fig['per_axis_pct'][a]:9.1f}" for a in axes)
+        lines.append(name.ljust(20) + cells + f"{fig['figure_pct']:9.1f}")
+    if td is not None:
+        lines.append("time domain: the whole recorded scan through the filtered loop (what a scan measures)")
+    return "\n".join(lines)
+
+
 def run_design(
     frd_paths: Sequence[Path], spectra_path: Path, config_path: Path, out: Path, quiet: bool = False
 ) -> int:
@@ -36,13 +57,15 @@ def run_design(
     try:
         frds = [FRD.load(p) for p in frd_paths]
         spectra = Spectra.load(spectra_path)
+        record = load_scan_record(spectra_path)
         config = load_config(config_path)
         if not quiet:
             print(
                 f"design: {config.objective}, band {config.band_hz[0]}-{config.band_hz[1]} Hz, "
                 f"{len(frds)} FRD(s), {len(spectra.regions)} regions, axes {', '.join(config.axes)}"
+                + (f"; scan record of {record.n} samples" if record is not None else "; no scan record")
             )
-        result = design(frds, spectra, config, progress=None if quiet else _progress)
+        result = design(frds, spectra, config, progress=None if quiet else _progress, record=record)
     except np.linalg.LinAlgError as exc:
         print(f"stagehil design: error: numerical failure ({exc})", file=sys.stderr)
         return 1
@@ -52,6 +75,7 @@ def run_design(
     write_json_atomic(out, result.to_json())
     print("RMS errors over all regions in nm (translations) and nrad (rotations):")
     print(result.table(unit_scale=1e9))
+    print(prediction_table(result))
     for name, cert in result.stability.items():
         print(f"stability ({name}): {cert.verdict} - {cert.reason}")
     print(

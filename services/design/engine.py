@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from stagehil.datafile import DataError
+from stagehil.design.acceptance import candidate_indices, choose_by_time_domain, steady_state_figures
 from stagehil.design.ccp import (
     CCPResult,
     DesignedAxis,
@@ -29,6 +30,7 @@ from stagehil.design.initial import initial_filters
 from stagehil.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
 from stagehil.design.resonances import inverse_disturbance_spectrum, select_resonances
 from stagehil.design.stability import StabilityCertificate, certify
+from stagehil.design.timedomain import ScanPredictor, ScanRecord, TimeDomainPrediction
 from stagehil.filters import FilterBank, Resonance, resonant_basis
 from stagehil.frd import FRD, interpolate_response
 from stagehil.spectra import Spectra, pair
@@ -48,6 +50,7 @@ class DesignResult:
     ccp: CCPResult
     elapsed_s: float
     config: DesignConfig
+    prediction: dict | None = None  # "prediction" of result.json: steady-state and time-domain figures
 
     @property
     def ok(self) -> bool:
@@ -71,6 +74,7 @@ class DesignResult:
                 for it in self.ccp.iterations
             ],
             "stability": {k: v.to_dict() for k, v in self.stability.items()},
+            "prediction": self.prediction,
             "elapsed_s": self.elapsed_s,
         }
 
@@ -306,14 +310,50 @@ def _certified_fallback(
     return bank, certify_bank(frds, bank)
 
 
+def _accept_by_time_domain(
+    frds: Sequence[FRD], prep: PreparedDesign, result: CCPResult, predictor: ScanPredictor
+) -> tuple[FilterBank, StabilityCertificate, TimeDomainPrediction, list[float | None]]:
+    """Iterate acceptance by the time-domain prediction (``stagehil.design.acceptance``); updates
+    ``result.rho`` and its message."""
+    history = result.history
+    same = [i for i, rho in enumerate(history) if np.array_equal(rho, result.rho)]
+    current = same[-1] if same else None
+    if current is None:  # the certified fallback returned no filter
+        history, current = [*history, result.rho], len(history)
+    idx = candidate_indices(len(history), current)
+    zero = np.zeros(prep.problem.n_rho)
+    choice = choose_by_time_domain(
+        predictor, [prep.bank(history[i]) for i in idx], lambda b: certify_bank(frds, b), prep.bank(zero)
+    )
+    figs = ", ".join("-" if f is None else f"{f:.1f} %" for f in choice.figures)
+    if choice.index < 0:
+        result.rho = zero
+        result.message += f"; time-domain acceptance: {choice.note} (candidates {figs})"
+        cert = certify_bank(frds, choice.bank)
+    else:
+        result.rho = history[idx[choice.index]]
+        result.message += (
+            f"; time-domain acceptance: accepted iterate {idx[choice.index]} of {len(history) - 1} "
+            f"(predicted {choice.prediction.figure:.1f} %; candidates {figs})"
+        )
+        cert = choice.certificate
+    assert cert is not None
+    return choice.bank, cert, choice.prediction, choice.figures
+
+
 def design(
     frds: Sequence[FRD],
     spectra: Spectra,
     config: DesignConfig,
     progress: Callable[[Iterate], None] | None = None,
+    record: ScanRecord | None = None,
 ) -> DesignResult:
     """Run the whole design. Raises DataError/ConfigError on bad input; a failed optimization is
     reported in ``result.ccp.status == "failed"`` with the best feasible filters found.
+
+    ``record``: the no-filter scan's error record behind ``spectra`` (a spectra dataset's
+    ``scan_*`` arrays): the filters are then accepted by the time-domain prediction of the
+    measured figure (``stagehil.design.acceptance``) and ``prediction["time_domain"]`` reports it.
     """
     t0 = time.perf_counter()
     prep = prepare(frds, spectra, config)
@@ -329,12 +369,28 @@ def design(
     cert_opt = certify_bank(frds, optimized)
     if cert_opt.verdict == "unstable":
         optimized, cert_opt = _certified_fallback(frds, prep, result, cert_opt)
+    td, candidates = None, None
+    if record is not None:
+        predictor = ScanPredictor(record, frds[0], spectra.freq_hz, config.scaling)
+        optimized, cert_opt, td, candidates = _accept_by_time_domain(frds, prep, result, predictor)
     metrics = {
         "without": prep.evaluate(None, axes),
         "initial": prep.evaluate(prep.initial, axes),
         "optimized": prep.evaluate(optimized, axes),
     }
     stability = {"initial": certify_bank(frds, prep.initial), "optimized": cert_opt}
+    prediction = {
+        "steady_state": steady_state_figures(metrics["optimized"], metrics["without"], axes),
+        "time_domain": None if td is None else td.to_dict(),
+        "time_domain_candidates_pct": candidates,
+        "scaling": {"method": config.scaling, "w": dict(zip(axes, prep.w.tolist(), strict=True))},
+        "grid": {
+            "f_min_hz": float(spectra.freq_hz[0]),
+            "f_max_hz": float(spectra.freq_hz[-1]),
+            "lines": int(spectra.n_f),
+        },
+    }
     return DesignResult(
-        axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config
+        axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config,
+        prediction,
     )

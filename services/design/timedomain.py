@@ -10,12 +10,15 @@ of ``T`` enter, and ``F - I`` vanishes at DC.
 Computation: ``F`` is the discrete bank the stage runs (Tustin, pre-warped, at the record's rate:
 ``stagehil.discrete``), ``G`` the measured FRD at ``z = e^{j w T}``; the record is zero-padded and
 the loop equation solved bin by bin of its DFT, which is the exact linear (causal, zero initial
-state) convolution as long as the padding holds the response's tail: the padding is doubled until
-the tail left at its end is below ``TAIL_RTOL`` of the peak (slow lightly damped closed-loop modes
-need long padding). ``G`` between FRD lines is interpolated (``FRD.at``); below the lowest line
-it is extrapolated as ``G(f_min) (f_min / f)^2`` when the data shows ``T ~ I`` there (integral
-action; the same rule as the certificate), and above the highest line ``T (F - I)`` is taken as 0
-(``|T|`` is far below 1 there).
+state) convolution as long as the padding holds the response's tail: the padding (from 20 s) is
+doubled until the tail left at its end, which wraps onto the record's start, is below
+``TAIL_RTOL`` of each axis' in-window RMS (slow lightly damped closed-loop modes need minutes).
+``G`` between FRD lines is interpolated (``FRD.at``); below the lowest line it is extrapolated
+as ``G(f_min) (f_min / f)^2`` when the data shows ``T ~ I`` there (integral action; the same rule
+as the certificate). The equation is solved up to ``max_hz`` (default ``BAND_FACTOR`` times the
+top of the spectra grid, at least 100 Hz, at most the FRD's top); above it ``e1 = e0`` is kept:
+``|T| << 1`` there, and what the filters change above ``max_hz`` reaches the windowed spectra
+only through the rectangular window's far sidelobes.
 
 The predicted errors are then windowed and transformed exactly like a measurement
 (``ScanRecord.spectra``), and the figure is the normalized Frobenius one of the README
@@ -35,10 +38,12 @@ from stagehil.design.metrics import fro_integral, scaling
 from stagehil.discrete import DiscreteFilterBank, discretize
 from stagehil.filters import FilterBank
 from stagehil.frd import FRD
-from stagehil.measure.spectra import scan_spectra
+from stagehil.measure.spectra import scan_spectra, scan_windows
 from stagehil.spectra import Spectra
 
-TAIL_RTOL = 1e-4  # the padded tail's end relative to the peak of the predicted error
+TAIL_RTOL = 1e-3  # the padded tail's end relative to the in-window RMS of the predicted error, per axis
+MAX_PAD_S = 640.0  # give up (a mode too slow to predict, or an unstable loop) beyond this padding
+BAND_FACTOR = 10.0  # the loop equation is solved up to BAND_FACTOR x the spectra grid's top (>= 100 Hz)
 LOW_T_TOL = 0.05  # ||T - I|| at the lowest FRD line below which G is extrapolated as f^-2
 RECORD_KEYS = (
     "scan_rate_hz",
@@ -195,12 +200,13 @@ class LoopModel:
     small solve per bin for each filter bank. ``axes``: the designed axes (columns of ``T``).
     """
 
-    def __init__(self, frd: FRD, rate_hz: float, n_fft: int, axes: Sequence[str]) -> None:
+    def __init__(self, frd: FRD, rate_hz: float, n_fft: int, axes: Sequence[str], max_hz: float) -> None:
         self.frd, self.rate_hz, self.n_fft = frd, float(rate_hz), int(n_fft)
         self.axes = tuple(axes)
         self.cols = [frd.outputs.index(a) for a in self.axes]
         f = np.arange(self.n_fft // 2 + 1) * self.rate_hz / self.n_fft
-        self.active = np.flatnonzero((f > 0) & (f <= frd.freq_hz[-1] * (1 + 1e-12)))
+        top = min(float(max_hz), frd.freq_hz[-1] * (1 + 1e-12))
+        self.active = np.flatnonzero((f > 0) & (f <= top))
         self.freq_hz = f[self.active]
         self.T = self._columns_of_T(self.freq_hz)  # (n_active, n_y, n_d)
 
@@ -279,7 +285,8 @@ def figures(
 class ScanPredictor:
     """Predicts filtered scans of one record with one FRD (the loop model is built once and grown
     when a bank needs longer padding). ``freq_hz``: the spectra grid (default: the design grid);
-    ``scaling_method``: W (``"rms"`` or ``"mean"``) from the record's no-filter spectra."""
+    ``scaling_method``: W (``"rms"`` or ``"mean"``) from the record's no-filter spectra;
+    ``pad_s`` the first padding (s); ``max_hz`` where the loop equation stops (module docstring)."""
 
     def __init__(
         self,
@@ -288,6 +295,7 @@ class ScanPredictor:
         freq_hz: np.ndarray | None = None,
         scaling_method: str = "rms",
         pad_s: float = 20.0,
+        max_hz: float | None = None,
     ) -> None:
         if record.outputs != frd.outputs:
             raise DataError(
@@ -299,13 +307,16 @@ class ScanPredictor:
         self.freq_hz = self.E0.freq_hz
         self.w = scaling(self.E0.spectra, scaling_method)
         self.pad_s = float(pad_s)
+        self.max_hz = float(max_hz) if max_hz is not None else max(100.0, BAND_FACTOR * self.freq_hz[-1])
+        windows = scan_windows(record.t, record.region, record.phase, record.rate_hz, record.window_s)
+        self._in_windows = np.concatenate([np.arange(w.start, w.stop) for w in windows])
         self._models: dict[tuple[int, tuple[str, ...]], LoopModel] = {}
 
     def _model(self, n_fft: int, axes: tuple[str, ...]) -> LoopModel:
         key = (n_fft, axes)
         if key not in self._models:
             self._models.clear()  # one at a time: the columns of T are large
-            self._models[key] = LoopModel(self.frd, self.record.rate_hz, n_fft, axes)
+            self._models[key] = LoopModel(self.frd, self.record.rate_hz, n_fft, axes, self.max_hz)
         return self._models[key]
 
     def filtered_error(self, bank: FilterBank | DiscreteFilterBank) -> tuple[np.ndarray, float]:
@@ -320,19 +331,19 @@ class ScanPredictor:
             raise DataError(f"{rec.source}: filter axes {missing} are not in the scan record ({rec.outputs})")
         pad = self.pad_s
         tail_n = max(1, round(0.1 * rec.rate_hz))
-        for _ in range(5):
+        while pad <= MAX_PAD_S:
             n_fft = scipy.fft.next_fast_len(rec.n + round(pad * rec.rate_hz), real=True)
             model = self._model(n_fft, axes)
             E0 = scipy.fft.rfft(rec.error, n=n_fft, axis=0)
             e1 = scipy.fft.irfft(model.filtered_error(E0, dbank), n=n_fft, axis=0)
-            peak = np.max(np.abs(e1[: rec.n]), axis=0)
+            rms = np.sqrt(np.mean(e1[self._in_windows] ** 2, axis=0))
             tail = np.max(np.abs(e1[-tail_n:]), axis=0)
-            if np.all(tail <= TAIL_RTOL * np.maximum(peak, 1e-300)):
+            if np.all(tail <= TAIL_RTOL * np.maximum(rms, 1e-300)):
                 self.pad_s = pad
                 return e1[: rec.n], pad
             pad *= 2.0
         raise ValueError(
-            f"the predicted error does not decay within {pad / 2:.0f} s after the scan: the loop with "
+            f"the predicted error does not decay within {MAX_PAD_S:.0f} s after the scan: the loop with "
             f"these filters is unstable or has closed-loop modes too slow to predict"
         )
 
