@@ -192,6 +192,10 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     except OSError as exc:
         return _error(cmd, f"--out {out}: could not write the dataset: {exc}", 1)
     print(f"{args.measure_command}: {result.stage_s:.1f} s stage time, {result.wall_s:.1f} s wall -> {path}")
+    if getattr(result, "comparison", None) is not None:
+        from stagehil.measure.comparison import describe
+
+        print(describe(result.comparison))
     return 0
 
 

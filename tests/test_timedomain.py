@@ -76,13 +76,15 @@ def _record(seed: int = 0) -> ScanRecord:
 
 
 def _simulate(record: ScanRecord, bank: FilterBank) -> np.ndarray:
-    """``e1 = (I + G F)^-1 (I + G) e0`` simulated in the time domain, every state starting at zero."""
+    """``e1 = (I + G F)^-1 (I + G) e0`` simulated in the time domain from the arming sample (the
+    first acceleration) on, every state starting at zero there; ``e1 = e0`` before."""
     G = _open_loop_ss()
     F = control.ss(*filter_state_space(discretize(bank, RATE)), 1.0 / RATE)
     eye = control.ss(np.zeros((0, 0)), np.zeros((0, 6)), np.zeros((6, 0)), np.eye(6), 1.0 / RATE)
     sys = control.feedback(eye, G * F) * (eye + G)
-    resp = control.forced_response(sys, U=record.error.T)
-    return np.asarray(resp.outputs).T
+    k0 = int(np.argmax(record.phase == PHASES.index("accelerate")))
+    resp = control.forced_response(sys, U=record.error[k0:].T)
+    return np.concatenate([record.error[:k0], np.asarray(resp.outputs).T])
 
 
 @pytest.mark.slow
@@ -99,6 +101,8 @@ def test_prediction_matches_time_domain_simulation(zeta: float) -> None:
     assert radius < 1.0  # a stable loop (else neither path means anything)
     predictor = ScanPredictor(record, _exact_frd())
     e1, _ = predictor.filtered_error(bank)
+    assert record.arm_index == round(0.3 * RATE)
+    np.testing.assert_array_equal(e1[: record.arm_index], record.error[: record.arm_index])
     reference = _simulate(record, bank)
     scale = np.max(np.abs(reference), axis=0)
     assert (

@@ -1,9 +1,11 @@
 """Time-domain prediction of a filtered scan from the recorded no-filter scan (pure functions).
 
 The loop is linear with output disturbances, so the error of the same scan with filters ``F``
-installed is ``e1 = (I + G F)^-1 (I + G) e0`` applied to the *whole* recorded no-filter error
-``e0`` (approach, idle, every ramp, step and constant-velocity segment), filter state starting from
-zero at the first sample, as on the stage (``StageLoop.install_filter`` zeroes it before a scan).
+installed is ``e1 = (I + G F)^-1 (I + G) e0`` applied to the recorded no-filter error ``e0`` from
+the sample where the stage arms the filters (the first region's first ``accelerate`` sample,
+``ScanRecord.arm_index``; ``stagehil.stage.runner``) to the end: every ramp, step and
+constant-velocity segment, filter state starting from zero there, as on the stage. Before it
+``e1 = e0`` (the slot is identity).
 With ``T = (I + G)^-1 G`` this is ``e1 = (I + T (F - I))^-1 e0``: only the designed axes' columns
 of ``T`` enter, and ``F - I`` vanishes at DC.
 
@@ -11,8 +13,11 @@ Computation: ``F`` is the discrete bank the stage runs (Tustin, pre-warped, at t
 ``stagehil.discrete``), ``G`` the measured FRD at ``z = e^{j w T}``; the record is zero-padded and
 the loop equation solved bin by bin of its DFT, which is the exact linear (causal, zero initial
 state) convolution as long as the padding holds the response's tail: the padding (from 20 s) is
-doubled until the tail left at its end, which wraps onto the record's start, is below
-``TAIL_RTOL`` of each axis' in-window RMS (slow lightly damped closed-loop modes need minutes).
+doubled until the tail halfway through it is below ``TAIL_RTOL`` of each axis' in-window RMS
+(slow lightly damped closed-loop modes need a minute or more; what wraps onto the record's start
+is the tail at the padding's end, smaller still). Halfway, not at the end: with a measured FRD
+the loop's response is not exactly causal (FRD noise), and its small pre-echo sits at the
+buffer's end whatever the padding.
 ``G`` between FRD lines is interpolated (``FRD.at``); below the lowest line it is extrapolated
 as ``G(f_min) (f_min / f)^2`` when the data shows ``T ~ I`` there (integral action; the same rule
 as the certificate). The equation is solved up to ``max_hz`` (default ``BAND_FACTOR`` times the
@@ -33,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
+from stagehil.bus import PHASES
 from stagehil.datafile import DataError
 from stagehil.design.metrics import fro_integral, scaling
 from stagehil.discrete import DiscreteFilterBank, discretize
@@ -104,6 +110,12 @@ class ScanRecord:
     @property
     def n(self) -> int:
         return int(self.error.shape[0])
+
+    @property
+    def arm_index(self) -> int:
+        """The sample at which the stage arms the filters: the first ``accelerate`` sample (0 if none)."""
+        acc = np.flatnonzero(self.phase == PHASES.index("accelerate"))
+        return int(acc[0]) if acc.size else 0
 
     @property
     def t(self) -> np.ndarray:
@@ -331,16 +343,20 @@ class ScanPredictor:
             raise DataError(f"{rec.source}: filter axes {missing} are not in the scan record ({rec.outputs})")
         pad = self.pad_s
         tail_n = max(1, round(0.1 * rec.rate_hz))
+        k0 = rec.arm_index
+        n = rec.n - k0
+        in_windows = self._in_windows[self._in_windows >= k0] - k0
         while pad <= MAX_PAD_S:
-            n_fft = scipy.fft.next_fast_len(rec.n + round(pad * rec.rate_hz), real=True)
+            n_fft = scipy.fft.next_fast_len(n + round(pad * rec.rate_hz), real=True)
             model = self._model(n_fft, axes)
-            E0 = scipy.fft.rfft(rec.error, n=n_fft, axis=0)
+            E0 = scipy.fft.rfft(rec.error[k0:], n=n_fft, axis=0)
             e1 = scipy.fft.irfft(model.filtered_error(E0, dbank), n=n_fft, axis=0)
-            rms = np.sqrt(np.mean(e1[self._in_windows] ** 2, axis=0))
-            tail = np.max(np.abs(e1[-tail_n:]), axis=0)
+            rms = np.sqrt(np.mean(e1[in_windows] ** 2, axis=0))
+            mid = n + round(0.5 * pad * rec.rate_hz)  # the causal tail, halfway through the padding
+            tail = np.max(np.abs(e1[mid : mid + tail_n]), axis=0)
             if np.all(tail <= TAIL_RTOL * np.maximum(rms, 1e-300)):
                 self.pad_s = pad
-                return e1[: rec.n], pad
+                return np.concatenate([rec.error[:k0], e1[:n]]), pad
             pad *= 2.0
         raise ValueError(
             f"the predicted error does not decay within {MAX_PAD_S:.0f} s after the scan: the loop with "

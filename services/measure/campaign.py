@@ -19,6 +19,7 @@ from stagehil.datafile import write_json_atomic
 from stagehil.design.timedomain import ScanRecord
 from stagehil.frd import FRD
 from stagehil.measure.client import StageClient, StageError, experiment_name
+from stagehil.measure.comparison import compare
 from stagehil.measure.excitation import MultisineSpec
 from stagehil.measure.frd import FRDEstimate, estimate_frd
 from stagehil.measure.spectra import scan_spectra
@@ -61,6 +62,7 @@ class SpectraMeasurement:
     stage_s: float
     wall_s: float
     record: ScanRecord | None = None  # the scan's whole error record (stored in the npz: scan_*)
+    comparison: dict | None = None  # with a design: measured figure vs its predictions (comparison.py)
 
     def sidecar(self, stage: str) -> dict:
         window_s = self.record.window_s if self.record is not None else 0.5
@@ -80,6 +82,7 @@ class SpectraMeasurement:
             "scan_record": None
             if self.record is None
             else {"samples": self.record.n, "rate_hz": self.record.rate_hz, "t0_s": self.record.t0_s},
+            "comparison": self.comparison,
         }
 
 
@@ -146,6 +149,7 @@ def measure_spectra(
         data.t.size / data.rate_hz,
         time.perf_counter() - t0,
         record,
+        compare(design, spectra) if design is not None else None,
     )
 
 

@@ -34,6 +34,7 @@ from stagehil import bus
 from stagehil.datafile import json_safe
 from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
 from stagehil.measure.client import StageClient
+from stagehil.measure.comparison import describe
 from stagehil.measure.excitation import default_frd_experiments
 
 log = logging.getLogger(__name__)
@@ -204,8 +205,13 @@ class MeasureService:
                     data = result.spectra
                 record = getattr(result, "record", None)  # spectra: the scan's error record
                 path = write_dataset(self.data_dir, job.name, data, result.sidecar(self.stage_id), record)
+                comparison = getattr(result, "comparison", None)  # with a design: measured vs predicted
+                if comparison is not None:
+                    log.info("job %s: %s", job.id, describe(comparison))
                 with self._lock:
-                    job.summary = json_safe({"stage_s": result.stage_s, "wall_s": result.wall_s})
+                    job.summary = json_safe(
+                        {"stage_s": result.stage_s, "wall_s": result.wall_s, "comparison": comparison}
+                    )
                     job.path, job.state = str(path), "done"
                 self._notices.put(
                     bus.encode_json({"job": job.id, "kind": job.kind, "name": job.name, "path": job.path})

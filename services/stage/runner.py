@@ -14,6 +14,13 @@ Timing convention: no extra computation delay; the command computed from ``y_k``
 ``[t_k, t_k+1)`` by the FMU's zero-order hold. ``stagehil.stage.model.sampled_open_loop`` is exact for
 this timing (``G = P C`` from ``u_G`` to ``y``, ``P`` the ZOH-sampled plant).
 
+Filter arming: a plan with ``filter_from = k_a`` (a scan: its first ``accelerate`` sample) runs the slot
+as identity, its state held at zero, before sample ``k_a`` and the installed filter from zero state at
+``k_a`` on, as a scanner's controller enables its scan filters when the scan starts: whatever the stage
+did before (an approach from anywhere, a synchronization wait of any length) does not reach them, so
+every scan with the same filters starts them alike and the time-domain prediction of a filtered scan
+(``stagehil.design.timedomain``) holds for it. Plans without ``filter_from`` run the filter throughout.
+
 Implementation: filter slot and controller form one discrete state space; a sample is a single
 matrix-vector product on a preallocated row ``[x (n) | e | u_G | F | y | r | exc | ff]`` whose outputs
 land in the next row, with the FMU reading and writing the same buffer by address (no per-sample
@@ -200,8 +207,21 @@ class StageLoop:
         self._build_step()
 
     def _build_step(self) -> None:
-        """The fused step matrix: row ``[xs | e | u_G | F | y | r | exc | ff]`` -> ``[xs' | e | u_G | F]``."""
+        """The fused step matrices: row ``[xs | e | u_G | F | y | r | exc | ff]`` -> ``[xs' | e | u_G | F]``;
+        ``_M`` with the filter slot, ``_M_bypass`` with the slot as identity and its state held at 0."""
         Af, Bf, Cf, Df = self._filter_ss
+        nf = Af.shape[0]
+        self._M = self._step_matrix(Af, Bf, Cf, Df)
+        self._M_bypass = self._step_matrix(
+            np.zeros_like(Af), np.zeros_like(Bf), np.zeros_like(Cf), np.eye(N_AXES)
+        )
+        nc = self._M.shape[0] - 18 - nf
+        n = nf + nc
+        o_e, o_ug, o_f, o_y, o_r, o_x, o_ff = (n + 6 * i for i in range(7))
+        self._layout = (n, nf, o_e, o_ug, o_f, o_y, o_r, o_x, o_ff, n + 42)
+        self._buf = None
+
+    def _step_matrix(self, Af: np.ndarray, Bf: np.ndarray, Cf: np.ndarray, Df: np.ndarray) -> np.ndarray:
         Ac, Bc, Cc, Dc = self.controller.state_space()
         nf, nc = Af.shape[0], Ac.shape[0]
         n = nf + nc
@@ -225,9 +245,7 @@ class StageLoop:
         put(slice(o_e, o_e + 6), z((6, nf)), z((6, nc)), six, z((6, 6)), z((6, 6)))
         put(slice(o_ug, o_ug + 6), Cf, z((6, nc)), Df, six, z((6, 6)))
         put(slice(o_f, o_f + 6), Dc @ Cf, Cc, Dc @ Df, Dc, six)
-        self._M = np.ascontiguousarray(M)
-        self._layout = (n, nf, o_e, o_ug, o_f, o_y, o_r, o_x, o_ff, width)
-        self._buf = None
+        return np.ascontiguousarray(M)
 
     def _buffer(self, rows: int) -> tuple[np.ndarray, list, list, list[int], list[int]]:
         n, _, _, _, o_f, o_y, _, _, _, width = self._layout
@@ -272,10 +290,11 @@ class StageLoop:
             raise ValueError(f"batch_samples must be an integer >= 1, got {batch_samples!r}")
         n_s, nf, o_e, o_ug, _, _, o_r, o_x, o_ff, _ = self._layout
         W, rows_in, rows_out, y_addr, f_addr = self._buffer(batch_samples)
-        W[0, :nf] = self._xf
+        arm = 0 if plan.filter_from is None else plan.filter_from  # filter slot identity before it
+        W[0, :nf] = self._xf if plan.filter_from is None else 0.0
         W[0, nf:n_s] = self._xc
         ff = feedforward_wrench(self.params, plan.acceleration)
-        M, h = self._M, self.h
+        M, M_bypass, h = self._M, self._M_bypass, self.h
         c, get_real, set_real, do_step = self._calls
         y_vr, f_vr = self._y_vr_addr, self._f_vr_addr
         dot = np.dot
@@ -295,7 +314,7 @@ class StageLoop:
                 for i in range(nb):
                     if (s := get_real(c, y_vr, 6, y_addr[i])) != FMI2_OK:
                         self._fail(s, "fmi2GetReal(y)", kg + i)
-                    dot(M, rows_in[i], out=rows_out[i + 1])
+                    dot(M if k0 + i >= arm else M_bypass, rows_in[i], out=rows_out[i + 1])
                     if (s := set_real(c, f_vr, 6, f_addr[i + 1])) != FMI2_OK:
                         self._fail(s, "fmi2SetReal(F)", kg + i)
                     if (s := do_step(c, (kg + i) * h, h, 1)) != FMI2_OK:

@@ -28,6 +28,7 @@ reference velocity of the rigid body exactly at every sample, and its position w
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -36,6 +37,7 @@ from stagehil.bus import PHASES
 from stagehil.stage.model import N_AXES, StageParams
 
 PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
+SYNC_SETTLE_S = 0.5  # s: shortest hold between the approach step and the first acceleration
 _QUINTIC_PEAK_ACC = 10.0 / math.sqrt(3.0)  # max |s''| of 10 t^3 - 15 t^4 + 6 t^5 on [0, 1]
 _QUINTIC_PEAK_VEL = 1.875  # max |s'|
 
@@ -47,7 +49,8 @@ class Plan:
     ``reference`` (n, 6) position (m, rad) in axis order; ``acceleration`` (n, 6) mean reference
     acceleration over each sample interval (for the mass feedforward); ``excitation`` (n, 6) added at the
     input of G (error units); ``region`` (n,) int, 0 = none, 1..8; ``phase`` (n,) int into
-    ``stagehil.bus.PHASES``.
+    ``stagehil.bus.PHASES``; ``filter_from``: the sample at which the loop arms the installed filters
+    (``stagehil.stage.runner``), None = they act from the first sample.
     """
 
     name: str
@@ -57,6 +60,7 @@ class Plan:
     excitation: np.ndarray
     region: np.ndarray
     phase: np.ndarray
+    filter_from: int | None = None  # the sample the installed filters are armed at (None: all along)
 
     def __post_init__(self) -> None:
         rate = float(self.rate_hz)
@@ -85,6 +89,11 @@ class Plan:
                 raise ValueError(f"Plan {self.name!r}: {key} values must be in [0, {hi or 'n_regions'}]")
             a.setflags(write=False)
             object.__setattr__(self, key, a)
+        k = self.filter_from
+        if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= n):
+            raise ValueError(
+                f"Plan {self.name!r}: filter_from must be None or an integer in [0, {n}], got {k!r}"
+            )
 
     @property
     def n(self) -> int:
@@ -336,8 +345,10 @@ def synchronized_scan_plan(
     sees the same time-locked (floor) disturbance, as the position-locked ones repeat anyway.
 
     ``start`` (6,) current position, ``t_now`` the stage time (s) at the plan's first sample. The plan:
-    the step from ``start`` to the first region's run-up point, an ``idle`` hold there until
-    ``t_now + elapsed`` is a multiple of ``period_s``, then the regions of :func:`scan_plan`.
+    the step from ``start`` to the first region's run-up point, an ``idle`` hold there (at least
+    ``SYNC_SETTLE_S``) until ``t_now + elapsed`` is a multiple of ``period_s``, then the regions of
+    :func:`scan_plan`; ``filter_from`` is the first region's first ``accelerate`` sample (the loop
+    arms the filters there).
     """
     approach = scan_plan(params, rate_hz, start, profile)
     first = int(np.argmax(approach.phase == PHASE_INDEX["accelerate"]))
@@ -349,8 +360,12 @@ def synchronized_scan_plan(
         raise ValueError(f"synchronized_scan_plan: period {period_s} s is not a whole number of samples")
     k_now = round(t_now * rate_hz)
     wait = (-(k_now + first)) % steps if steps else 0
+    settle = round(SYNC_SETTLE_S * rate_hz)
+    if steps and wait < settle:  # let the approach settle before the filters are armed
+        wait += steps * math.ceil((settle - wait) / steps)
     parts = [_slice(approach, 0, first, "approach")] if first else []
     if wait:
         parts.append(idle_plan("sync", rate_hz, home, wait / rate_hz))
     parts.append(regions)
-    return concatenate("scan", parts)
+    plan = concatenate("scan", parts)
+    return dataclasses.replace(plan, filter_from=plan.n - regions.n)
