@@ -17,6 +17,7 @@ from stagehil import bus
 from stagehil.design.config import AxisConfig, DesignConfig
 from stagehil.design.engine import design
 from stagehil.design.metrics import fro_integral, scaling
+from stagehil.design.timedomain import load_scan_record
 from stagehil.frd import FRD
 from stagehil.measure import service as measure_service
 from stagehil.measure.client import StageError
@@ -134,23 +135,39 @@ def test_two_identical_scans_agree_apart_from_noise(measured):
     assert diff < 0.1, diff
 
 
-def test_design_on_measured_data_lowers_the_measured_frobenius_figure(rig, measured):
-    session, _, _ = rig
+@pytest.mark.slow
+def test_design_on_measured_data_lowers_the_measured_frobenius_figure_as_predicted(rig, measured):
+    session, root, _ = rig
     frd, (s1, _) = measured
+    record = load_scan_record(root / "data" / "scan1.npz")
+    assert record is not None and record.n > 0
     config = DesignConfig(axes={a: AxisConfig(None, 3, 0.5) for a in ("x", "z", "theta_x", "theta_y")})
-    result = design([frd], s1, config)
+    result = design([frd], s1, config, record=record)
     assert result.ok and result.stability["optimized"].verdict == "stable", result.stability[
         "optimized"
     ].reason
-    after = Spectra.load(_job(session, "spectra", {"name": "scan-opt", "design": result.to_json()})["path"])
+    job = _job(session, "spectra", {"name": "scan-opt", "design": result.to_json()})
+    after = Spectra.load(job["path"])
     w = scaling(s1.spectra, "rms")
     ratio = np.sqrt(fro_integral(after.spectra, w) / fro_integral(s1.spectra, w))
-    predicted = np.sqrt(result.metrics["optimized"].fro_integral / result.metrics["without"].fro_integral)
+    predicted = result.prediction["time_domain"]["figure_pct"]
+    steady = result.prediction["steady_state"]["figure_pct"]
     print(
         f"normalized Frobenius figure: measured {100 * ratio:.1f} % of no filter "
-        f"(predicted {100 * predicted:.1f} %)"
+        f"(predicted: time domain {predicted:.1f} %, steady state {steady:.1f} %)"
     )
-    assert ratio < 1.0
+    assert abs(100 * ratio - predicted) < 3.0  # the promise is what is measured (bench: within 0.1)
+    assert 100 * ratio < 95.0
+    # the service computed the same comparison, and recorded it in the job and the sidecar
+    comparison = job["comparison"]
+    assert comparison["measured"]["figure_pct"] == pytest.approx(100 * ratio, abs=1e-6)
+    assert comparison["time_domain"]["figure_pct"] == pytest.approx(predicted)
+    sidecar = json.loads((root / "data" / "scan-opt.json").read_text())
+    assert sidecar["comparison"]["measured"]["figure_pct"] == pytest.approx(100 * ratio, abs=1e-6)
+    for axis in config.axes:
+        assert comparison["measured"]["per_axis_pct"][axis] == pytest.approx(
+            comparison["time_domain"]["per_axis_pct"][axis], abs=3.0
+        )
 
 
 def test_sidecars_say_how_it_was_measured(rig, measured):

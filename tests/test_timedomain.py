@@ -12,6 +12,9 @@ import pytest
 from stagehil.axes import AXES
 from stagehil.bus import PHASES
 from stagehil.datafile import DataError
+from stagehil.design.acceptance import candidate_indices, choose_by_time_domain
+from stagehil.design.config import AxisConfig, DesignConfig
+from stagehil.design.engine import certify_bank, design
 from stagehil.design.timedomain import ScanPredictor, ScanRecord, load_scan_record, predict_scan
 from stagehil.discrete import discretize
 from stagehil.filters import FilterBank, Resonance
@@ -163,3 +166,46 @@ def test_bad_record_is_refused() -> None:
     frd = _exact_frd().select(["x", "y", "theta_z", "z", "theta_y", "theta_x"])
     with pytest.raises(DataError, match="differ from the FRD outputs"):
         ScanPredictor(record, frd)
+
+
+def test_acceptance_keeps_the_best_time_domain_figure_and_never_worse_than_no_filter() -> None:
+    record, frd = _record(4), _exact_frd()
+    predictor = ScanPredictor(record, frd)
+    good = _bank(0.05)
+    zeta = 0.05
+    worse = FilterBank({"x": [Resonance(3.1, zeta, rho1=-2 * zeta * 2 * math.pi * 3.1 * 0.5, rho2=0.0)]})
+    calls = []
+
+    def certify(bank: FilterBank):
+        calls.append(bank)
+        return certify_bank([frd], bank)
+
+    assert predictor.predict(worse).figure > 100.0 > predictor.predict(good).figure
+    only_worse = choose_by_time_domain(predictor, [worse], certify, FilterBank({}))
+    assert only_worse.index == -1 and only_worse.prediction.figure == pytest.approx(100.0)
+    assert "returning no filter" in only_worse.note and calls == []  # worse than none: not even certified
+    both = choose_by_time_domain(predictor, [worse, good], certify, FilterBank({}))
+    assert both.index == 1 and both.bank == good and both.certificate.verdict == "stable"
+    assert both.figures[0] > 100.0 and both.figures[1] == pytest.approx(predictor.predict(good).figure)
+    assert candidate_indices(8, 7) == [1, 3, 5, 7] and candidate_indices(1, 0) == [0]
+
+
+@pytest.mark.slow
+def test_design_reports_and_accepts_by_the_time_domain_prediction() -> None:
+    record, frd = _record(5), _exact_frd()
+    spectra = record.spectra()
+    config = DesignConfig(axes={a: AxisConfig(None, 2, 0.5) for a in ("x", "z")})
+    plain = design([frd], spectra, config).to_json()["prediction"]
+    assert plain["time_domain"] is None and plain["time_domain_candidates_pct"] is None
+    result = design([frd], spectra, config, record=record)
+    pred = result.to_json()["prediction"]
+    independent = ScanPredictor(record, frd, spectra.freq_hz).predict(result.optimized)
+    assert pred["time_domain"]["figure_pct"] == pytest.approx(independent.figure, abs=1e-9)
+    assert pred["time_domain"]["figure_pct"] == pytest.approx(min(pred["time_domain_candidates_pct"]))
+    assert pred["time_domain"]["figure_pct"] < 100.0
+    m = result.metrics
+    assert pred["steady_state"]["figure_pct"] == pytest.approx(
+        100 * math.sqrt(m["optimized"].fro_integral / m["without"].fro_integral)
+    )
+    assert pred["grid"] == {"f_min_hz": 1.0, "f_max_hz": 20.0, "lines": 1000}
+    assert "time-domain acceptance" in result.ccp.message
