@@ -390,7 +390,9 @@ def design(
             "lines": int(spectra.n_f),
         },
     }
-    return DesignResult(
-        axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config,
-        prediction,
+    return dataclasses.replace(
+        DesignResult(
+            axes, prep.initial, optimized, metrics, stability, result, time.perf_counter() - t0, config
+        ),
+        prediction=prediction,
     )
