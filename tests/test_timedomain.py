@@ -161,6 +161,13 @@ def test_bad_record_is_refused() -> None:
     arrays["scan_label_start"] = arrays["scan_label_start"][::-1]
     with pytest.raises(DataError, match="scan_label_start"):
         ScanRecord.from_arrays(arrays, "bad.npz")
+    arrays = record.to_arrays()
+    arrays["scan_detrend"] = np.array("cubic")
+    with pytest.raises(DataError, match="scan_detrend must be one of"):
+        ScanRecord.from_arrays(arrays, "bad.npz")
+    del arrays["scan_error"]
+    with pytest.raises(DataError, match=r"bad.npz: scan record incomplete, missing \['scan_error'\]"):
+        ScanRecord.from_arrays(arrays, "bad.npz")
     with pytest.raises(DataError, match="scan_error must be"):
         ScanRecord(RATE, record.error[:, :3], record.region, record.phase, AXES, 1.0, "linear")
     frd = _exact_frd().select(["x", "y", "theta_z", "z", "theta_y", "theta_x"])

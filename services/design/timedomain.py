@@ -44,7 +44,7 @@ from stagehil.design.metrics import fro_integral, scaling
 from stagehil.discrete import DiscreteFilterBank, discretize
 from stagehil.filters import FilterBank
 from stagehil.frd import FRD
-from stagehil.measure.spectra import scan_spectra, scan_windows
+from stagehil.measure.spectra import DETRENDS, scan_spectra, scan_windows
 from stagehil.spectra import Spectra
 
 TAIL_RTOL = 1e-3  # the padded tail's end relative to the in-window RMS of the predicted error, per axis
@@ -104,6 +104,10 @@ class ScanRecord:
             object.__setattr__(self, key, a.astype(np.int64))
         if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise DataError(f"{self.source}: scan_rate_hz must be > 0, got {self.rate_hz}")
+        if not (np.isfinite(self.window_s) and self.window_s > 0):
+            raise DataError(f"{self.source}: scan_window_s must be > 0 s, got {self.window_s}")
+        if self.detrend not in DETRENDS:
+            raise DataError(f"{self.source}: scan_detrend must be one of {DETRENDS}, got {self.detrend!r}")
         object.__setattr__(self, "error", e)
         object.__setattr__(self, "outputs", tuple(self.outputs))
 
