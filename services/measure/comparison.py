@@ -61,8 +61,8 @@ def _figure(fig: dict | None) -> dict | None:
 
 
 def describe(comparison: dict) -> str:
-    """One line: ``measured 84.9 % (no filter = 100 %); predicted: time domain 84.9 %, steady
-    state 84.8 %``."""
+    """``measured 84.9 % (no filter = 100 %); predicted: time domain 84.9 %, steady state 84.8 %``
+    and a second line with the three figures per axis."""
     if "error" in comparison:
         return f"measured figure not compared: {comparison['error']}"
 
@@ -71,7 +71,20 @@ def describe(comparison: dict) -> str:
             return "not predicted"
         return f"{fig['figure_pct']:.1f} %"
 
-    return (
+    line = (
         f"measured {pct(comparison['measured'])} (no filter = 100 %); predicted: time domain "
         f"{pct(comparison['time_domain'])}, steady state {pct(comparison['steady_state'])}"
     )
+    per_axis = [
+        comparison[k] and comparison[k].get("per_axis_pct")
+        for k in ("measured", "time_domain", "steady_state")
+    ]
+    if not per_axis[0]:
+        return line
+
+    def cell(table: dict | None, axis: str) -> str:
+        value = (table or {}).get(axis)
+        return "-" if value is None else f"{value:.1f}"
+
+    cells = ", ".join(f"{a} {' / '.join(cell(t, a) for t in per_axis)}" for a in per_axis[0])
+    return f"{line}\nper axis, measured / time domain / steady state %: {cells}"
