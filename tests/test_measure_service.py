@@ -136,8 +136,8 @@ def test_two_identical_scans_agree_apart_from_noise(measured):
 
 
 @pytest.mark.slow
-def test_design_on_measured_data_lowers_the_measured_frobenius_figure_as_predicted(rig, measured):
-    session, root, _ = rig
+def test_design_on_measured_data_lowers_the_measured_frobenius_figure_as_predicted(rig, measured, tmp_path):
+    session, root, p_stage = rig
     frd, (s1, _) = measured
     record = load_scan_record(root / "data" / "scan1.npz")
     assert record is not None and record.n > 0
@@ -168,6 +168,18 @@ def test_design_on_measured_data_lowers_the_measured_frobenius_figure_as_predict
         assert comparison["measured"]["per_axis_pct"][axis] == pytest.approx(
             comparison["time_domain"]["per_axis_pct"][axis], abs=3.0
         )
+    # the CLI prints the same comparison
+    (tmp_path / "result.json").write_text(json.dumps(result.to_json()))
+    cmd = [sys.executable, "-m", "stagehil.cli", "measure", "spectra", "--stage", STAGE]
+    cmd += ["--connect", f"tcp/127.0.0.1:{p_stage}", "--filter", str(tmp_path / "result.json")]
+    res = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "cli-opt.npz")], capture_output=True, text=True, timeout=300
+    )
+    assert res.returncode == 0, res.stderr
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("measured "))
+    measured_cli = float(line.split()[1])
+    assert abs(measured_cli - predicted) < 3.0 and f"time domain {predicted:.1f} %" in line, line
+    assert "per axis, measured / time domain / steady state %: x " in res.stdout
 
 
 def test_sidecars_say_how_it_was_measured(rig, measured):
