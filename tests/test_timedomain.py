@@ -4,6 +4,7 @@ FRD on DFT bins)."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import control
@@ -29,6 +30,7 @@ PARAMS = load_stage_params()
 CONTROLLER = design_controller(PARAMS, RATE)
 
 
+@functools.cache
 def _exact_frd() -> FRD:
     f = np.concatenate([np.arange(0.05, 20.0, 0.05), np.logspace(np.log10(20.0), np.log10(2400.0), 600)[1:]])
     return FRD(f, sampled_open_loop(PARAMS, f, RATE, CONTROLLER), AXES, AXES, source="exact G")
@@ -129,6 +131,7 @@ def test_prediction_matches_time_domain_simulation(zeta: float) -> None:
 def test_no_filter_is_the_record() -> None:
     record = _record(1)
     pred = predict_scan(record, _exact_frd(), None)
+    np.testing.assert_array_equal(pred.error, record.error)
     assert pred.figure == pytest.approx(100.0, abs=1e-9)
     assert all(v == pytest.approx(100.0, abs=1e-9) for v in pred.per_axis.values())
     empty = ScanPredictor(record, _exact_frd()).predict(FilterBank({}))
@@ -175,6 +178,7 @@ def test_bad_record_is_refused() -> None:
         ScanPredictor(record, frd)
 
 
+@pytest.mark.slow
 def test_acceptance_keeps_the_best_time_domain_figure_and_never_worse_than_no_filter() -> None:
     record, frd = _record(4), _exact_frd()
     predictor = ScanPredictor(record, frd)
