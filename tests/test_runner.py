@@ -244,3 +244,31 @@ def test_argument_checks(stage_fmu, tmp_path):
     with pytest.raises(RuntimeError, match="closed"):
         loop.run(ok, batch_samples=10, on_batch=lambda b: None)
     assert not list(tmp_path.glob("fmu-instance-*"))  # the unzip directory went with the instance
+
+
+@pytest.mark.slow
+def test_filters_are_armed_at_filter_from(stage_fmu):
+    """Before ``filter_from`` the slot is identity (the error equals the unfiltered run's to rounding);
+    from it on the filter acts, from zero state; without ``filter_from`` it acts from the start."""
+    rng = np.random.default_rng(3)
+    n, arm = 2000, 700
+    exc = np.zeros((n, AXES_N))
+    exc[:, 0] = 1e-6 * np.sin(2 * np.pi * 4.0 * np.arange(n) / 5000.0) + 1e-7 * rng.normal(size=n)
+    base = hold_plan("h", 5000.0, np.zeros(AXES_N), exc)
+    armed = Plan(
+        base.name, 5000.0, base.reference, base.acceleration, base.excitation, base.region, base.phase, arm
+    )
+    bank = FilterBank({"x": [Resonance(4.0, 0.05, rho1=2 * 0.05 * 2 * math.pi * 4.0 * 1.5, rho2=0.0)]})
+    runs = {}
+    for name, plan, filt in (("none", base, None), ("armed", armed, bank), ("always", base, bank)):
+        with StageLoop(PARAMS, fmu_path=stage_fmu, seed=1, noise=False) as loop:
+            loop.install_filter(filt)
+            runs[name], _ = _collect(loop, plan)
+    e0, ea, e1 = (runs[k]["error"][:, 0] for k in ("none", "armed", "always"))
+    np.testing.assert_allclose(ea[:arm], e0[:arm], rtol=1e-12, atol=1e-12 * np.max(np.abs(e0)))  # rounding
+    assert np.max(np.abs(ea[arm + 10 :] - e0[arm + 10 :])) > 1e-3 * np.max(np.abs(e0))
+    assert np.max(np.abs(e1[:arm] - e0[:arm])) > 1e-3 * np.max(np.abs(e0))
+    with pytest.raises(ValueError, match="filter_from"):
+        Plan(
+            "bad", 5000.0, base.reference, base.acceleration, base.excitation, base.region, base.phase, n + 1
+        )
