@@ -85,6 +85,12 @@ def run_design(
     if not result.ok:
         print(f"stagehil design: error: {result.ccp.message}", file=sys.stderr)
         return 1
+    if "time-domain acceptance: no candidate" in result.ccp.message:
+        print(
+            "stagehil design: warning: no designed filter is predicted to lower the measured figure; "
+            "the result carries no filter (rho = 0)",
+            file=sys.stderr,
+        )
     if result.stability["optimized"].verdict != "stable":
         print(
             f"stagehil design: warning: the optimized filters are not certified stable "
