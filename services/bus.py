@@ -41,11 +41,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from stagehil import formats
 from stagehil.axes import AXES
 from stagehil.datafile import json_safe
 
-SIGNALS_FORMAT = "stagehil.signals/1"
-EXPERIMENT_FORMAT = "stagehil.experiment/1"
+SIGNALS_FORMAT = formats.SIGNALS
+EXPERIMENT_FORMAT = formats.EXPERIMENT
 EXPERIMENT_STATES = ("done", "stopped", "failed")
 PHASES = ("idle", "accelerate", "constant", "decelerate", "step", "excite")
 SIGNAL_GROUPS = ("reference", "error", "plant_input", "excitation")
@@ -257,10 +258,14 @@ def decode_json(payload: bytes | None, what: str = "payload") -> dict:
     """Parse a JSON object payload (empty -> ``{}``); raises ValueError naming ``what``."""
     if not payload:
         return {}
+    from stagehil.safefile import MAX_DEPTH, InputLimitError, loads_json_bounded
+
     try:
-        obj = json.loads(bytes(payload).decode())
+        obj = loads_json_bounded(bytes(payload).decode(), what, MAX_DEPTH)  # depth-limited
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{what} is not valid JSON: {exc}") from None
+    except InputLimitError as exc:
+        raise ValueError(str(exc)) from None
     if not isinstance(obj, dict):
         raise ValueError(f"{what} must be a JSON object, got {type(obj).__name__}")
     return obj

@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from stagehil import formats
 from stagehil.datafile import DataError
 from stagehil.design.acceptance import candidate_indices, choose_by_time_domain, steady_state_figures
 from stagehil.design.ccp import (
@@ -35,7 +36,7 @@ from stagehil.filters import FilterBank, Resonance, resonant_basis
 from stagehil.frd import FRD, interpolate_response
 from stagehil.spectra import Spectra, pair
 
-RESULT_FORMAT = "stagehil.design/1"
+RESULT_FORMAT = formats.DESIGN
 
 
 @dataclass(frozen=True)

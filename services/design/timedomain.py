@@ -33,13 +33,15 @@ per axis (W cancels) and overall.
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import scipy.fft
 from stagehil.bus import PHASES
-from stagehil.datafile import DataError
+from stagehil.datafile import DataError, read_arrays
 from stagehil.design.metrics import fro_integral, scaling
 from stagehil.discrete import DiscreteFilterBank, discretize
 from stagehil.filters import FilterBank
@@ -195,18 +197,21 @@ class ScanRecord:
         )
 
 
-def load_scan_record(path) -> ScanRecord | None:
+def load_scan_record(path: Path | str) -> ScanRecord | None:
     """The scan record stored in a spectra ``.npz`` (None if the file has none, e.g. ``.mat``/``.csv``
-    or a dataset written before records were kept)."""
-    from pathlib import Path
-
+    or a dataset written before records were kept). Read with the bounded reader
+    (``stagehil.datafile.read_arrays``: sizes checked before anything is inflated)."""
     path = Path(path)
     if path.suffix.lower() != ".npz":
         return None
-    with np.load(path, allow_pickle=False) as z:
-        if "scan_error" not in z.files:
-            return None
-        return ScanRecord.from_arrays({k: z[k] for k in RECORD_KEYS if k in z.files}, str(path))
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = {n.removesuffix(".npy") for n in zf.namelist()}
+    except Exception as exc:  # a damaged archive fails in many ways (BadZipFile, OSError, EOFError, ...)
+        raise DataError(f"{path}: not a valid .npz file ({type(exc).__name__}: {exc})") from None
+    if "scan_error" not in names:
+        return None
+    return ScanRecord.from_arrays(read_arrays(path, RECORD_KEYS), str(path))
 
 
 class LoopModel:
