@@ -1,9 +1,9 @@
 """The stage service: the HIL loop (``StageLoop``) behind Zenoh.
 
-- publishes signal batches on ``stagehil/stage/<id>/signals`` (``stagehil.bus`` encoding) from a
-  bounded queue on its own thread. Free-running, a full queue (a slow subscriber) makes the loop
-  wait: the simulation slows to the network's pace and nothing is lost. Paced (real time), the
-  loop never waits for the network: the batch is dropped and counted, and ``seq`` shows the gap;
+- publishes signal batches on ``stagehil/stage/<id>/signals`` (``stagehil.bus`` encoding) through
+  ``stagehil.stage.publisher.SignalPublisher``. Free-running, a slow subscriber makes the loop
+  wait: the simulation slows to its pace and nothing is lost. Paced (real time), the loop never
+  waits for the network: a slow subscriber's link drops its own batches (``seq`` shows the gap);
 - after every experiment (done, stopped or failed) publishes one end-of-experiment record on
   ``stagehil/stage/<id>/experiments``, through the same FIFO after the experiment's batches,
   never dropped;
@@ -21,7 +21,9 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import os
 import queue
+import socket
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -33,6 +35,7 @@ from stagehil.discrete import discretize
 from stagehil.filters import FilterBank
 from stagehil.multisine import MultisineSpec
 from stagehil.stage.model import closed_loop_matrix
+from stagehil.stage.publisher import SignalPublisher
 from stagehil.stage.runner import FmuError, LoopBatch, RunStats, StageLoop, filter_state_space
 from stagehil.stage.trajectory import Plan, disturbance_period_s, hold_plan, synchronized_scan_plan
 
@@ -41,21 +44,6 @@ COMMANDS = ("scan", "excite", "filter", "status")
 MAX_EXPERIMENT_S = 600.0  # default cap of one experiment's stage time (s)
 MAX_EXCITATION = 1e-2  # default cap of a multisine's peak per axis (m or rad, error units)
 MAX_NAME_LENGTH = 200
-
-
-def batch_matrix(batch: LoopBatch) -> np.ndarray:
-    """A loop batch as the (rows, len(bus.COLUMNS)) matrix of the signals encoding."""
-    return np.column_stack(
-        [
-            batch.t,
-            batch.reference,
-            batch.error,
-            batch.plant_input,
-            batch.excitation,
-            batch.region,
-            batch.phase,
-        ]
-    )
 
 
 def closed_loop_radius(loop: StageLoop, bank: FilterBank) -> float:
@@ -69,133 +57,6 @@ def closed_loop_radius(loop: StageLoop, bank: FilterBank) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
-class SignalPublisher:
-    """Publishes signal batches and end-of-experiment records from one bounded FIFO, on a thread
-    of its own (so batches and records leave in the order they were queued).
-
-    ``block``: what :meth:`submit` does when the queue is full: wait for room (free-running stage:
-    backpressure slows the simulation, nothing is lost) or drop and count the batch (paced stage:
-    the loop keeps real time; ``seq`` shows the gap). :meth:`finish` always waits: a record is
-    never dropped. Waiting gives up only after :meth:`abort` (shutdown with a stuck network).
-    """
-
-    def __init__(self, session, stage_id: str, *, block: bool, maxsize: int = 500) -> None:
-        import zenoh
-
-        self.stage_id = stage_id
-        self.block = bool(block)
-        cc = zenoh.CongestionControl.BLOCK
-        self._pub = session.declare_publisher(bus.signals_key(stage_id), congestion_control=cc)
-        self._records = session.declare_publisher(bus.experiments_key(stage_id), congestion_control=cc)
-        self._queue: queue.Queue = queue.Queue(maxsize=maxsize)
-        self._seq = itertools.count()
-        self._closing = threading.Event()  # no more messages accepted; the thread ends when idle
-        self._stop = threading.Event()  # the thread ends before its next message
-        self._abort = threading.Event()  # waiting submit/finish calls give up
-        self.dropped = 0  # batches dropped by submit (full queue in paced mode, or at shutdown)
-        self.published = 0  # batches handed to Zenoh
-        self.records = 0  # end-of-experiment records handed to Zenoh
-        self.failed = 0  # puts that raised while the publisher was open
-        self.discarded = 0  # messages still queued when close gave up
-        self._thread = threading.Thread(target=self._run, name=f"publish-{stage_id}", daemon=True)
-        self._thread.start()
-
-    def submit(self, experiment: str, batch: LoopBatch, last: bool) -> bool:
-        """Queue one batch (sequence numbers count every batch, dropped ones included); False if
-        it was dropped."""
-        message = bus.SignalBatch(
-            self.stage_id, next(self._seq), experiment, batch_matrix(batch), self.dropped, last
-        )
-        if self.block:
-            queued = self._put(("batch", message))
-        else:
-            queued = False
-            if not self._closing.is_set():
-                try:
-                    self._queue.put_nowait(("batch", message))
-                    queued = True
-                except queue.Full:
-                    pass
-        if not queued:
-            self.dropped += 1
-        return queued
-
-    def finish(self, record: dict) -> bool:
-        """Queue an end-of-experiment record behind the batches already queued, waiting for room
-        (never dropped, unless the publisher is closed or aborted: then False)."""
-        queued = self._put(("record", record))
-        if not queued:
-            log.warning(
-                "stage %s: end record of %s not published (shutting down)",
-                self.stage_id,
-                record.get("experiment"),
-            )
-        return queued
-
-    def abort(self) -> None:
-        """Make waiting :meth:`submit` / :meth:`finish` calls give up (shutdown, stuck network)."""
-        self._abort.set()
-
-    def _put(self, item: tuple) -> bool:
-        """Queue ``item``, waiting for room; False if the publisher is closed, or if it is aborted
-        and there is still no room."""
-        while not self._closing.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                if self._abort.is_set():
-                    break
-        return False
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                kind, message = self._queue.get(timeout=0.05)
-            except queue.Empty:
-                if self._closing.is_set():
-                    return
-                continue
-            try:
-                if kind == "batch":
-                    payload, attachment = bus.encode_signals(message)
-                    self._pub.put(payload, attachment=attachment)
-                    self.published += 1
-                else:
-                    self._records.put(bus.encode_json(message))
-                    self.records += 1
-            except Exception:
-                if self._closing.is_set():  # closed on purpose, e.g. the session is going away
-                    self.discarded += 1
-                else:
-                    self.failed += 1
-                    log.exception("stage %s: publishing %s failed", self.stage_id, kind)
-
-    def close(self, timeout: float = 2.0) -> None:
-        """Deliver what is queued (up to ``timeout`` s), then stop the thread and undeclare. Idempotent;
-        later ``submit``/``finish`` calls drop."""
-        if self._closing.is_set() and not self._thread.is_alive():
-            return
-        self._closing.set()
-        self._thread.join(timeout)
-        if self._thread.is_alive():  # the network does not take more: give up what is left
-            self._stop.set()
-            self._abort.set()
-            self._thread.join(0.5)
-        left = self._queue.qsize()
-        if left:
-            self.discarded += left
-            log.warning("stage %s: %d message(s) not published at shutdown", self.stage_id, left)
-        if self._thread.is_alive():  # stuck in a put: the session's close will undeclare
-            log.warning("stage %s: publisher thread still blocked in the network at shutdown", self.stage_id)
-            return
-        for pub in (self._pub, self._records):
-            try:
-                pub.undeclare()
-            except Exception as exc:  # the session may already be closed
-                log.debug("undeclare at shutdown: %r", exc)
-
-
 @dataclass(eq=False)
 class Experiment:
     id: str
@@ -206,6 +67,8 @@ class Experiment:
     stats: RunStats | None = None
     error: str | None = None
     filter: dict | None = None  # the filter bank installed while it ran
+    design: dict | None = None  # and the provenance of its design
+    record: dict | None = None  # its end-of-experiment record, once it ended
     samples: int = field(init=False)
     rate_hz: float = field(init=False)
     end_position: np.ndarray = field(init=False, repr=False)
@@ -238,6 +101,8 @@ class Experiment:
             )
         if self.error:
             out["error"] = self.error
+        if self.record is not None:
+            out["record"] = self.record
         return out
 
 
@@ -277,6 +142,7 @@ class StageService:
     batch_s: float = 0.01
     max_experiment_s: float = MAX_EXPERIMENT_S
     max_excitation: float = MAX_EXCITATION
+    listen: tuple[str, ...] = ()  # the session's listen endpoints (reported in status)
     _jobs: queue.Queue = field(default_factory=queue.Queue, init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False)  # the state below
     _plan_lock: threading.Lock = field(default_factory=threading.Lock, init=False)  # plan + enqueue
@@ -287,6 +153,7 @@ class StageService:
     _names: set = field(default_factory=set, init=False)  # every name used since start
     _counter: itertools.count = field(default_factory=lambda: itertools.count(1), init=False)
     _filter_json: dict | None = field(default=None, init=False)
+    _design: dict | None = field(default=None, init=False)  # provenance of the installed design
     _failure: str | None = field(default=None, init=False)
 
     @property
@@ -322,27 +189,17 @@ class StageService:
     # --- commands --------------------------------------------------------------------------
 
     def _handler(self, command: str):
+        method = getattr(self, f"cmd_{command}")
+
         def handle(query) -> None:
-            try:
-                request = bus.decode_json(
-                    query.payload.to_bytes() if query.payload is not None else None, f"{command} request"
-                )
-                reply = getattr(self, f"cmd_{command}")(request)
-            except ValueError as exc:
-                reply = {"ok": False, "error": f"{command}: {exc}"}
-            except KeyError as exc:
-                reply = {"ok": False, "error": f"{command}: missing key {exc}"}
-            except Exception as exc:  # keep the service alive, tell the caller what happened
-                log.exception("command %s failed", command)
-                reply = {"ok": False, "error": f"{command}: internal error: {type(exc).__name__}: {exc}"}
-            query.reply(query.key_expr, bus.encode_json(reply))
+            bus.answer_query(query, command, method, log)
 
         return handle
 
     def failure(self) -> str | None:
         """Why the stage cannot run experiments any more (the FMU failed), or None."""
         # StageLoop keeps its own failure (it refuses to run after an FMI error)
-        return self._failure or getattr(self.loop, "_failed", None)
+        return self._failure or self.loop.failure
 
     def cmd_scan(self, request: dict) -> dict:
         """Queue the 8-region scan, its regions started on the floor vibration's period (so every
@@ -395,12 +252,17 @@ class StageService:
 
         Refused while an experiment runs or is queued, after an FMU failure, and unless the design's
         optimized filters carry a ``stable`` certificate and the stage's exact closed loop with them
-        is stable.
+        is stable. Refused, unless the request also says ``"force": true``, if the design was made
+        for another axis set or from another stage's data (its ``axes`` and ``provenance``, see
+        ``stagehil.provenance``). What was installed, and from where, is in ``status["design"]``.
         """
         clear = request.get("clear", False)
         if clear is not True and clear is not False:
             raise ValueError(f"'clear' must be true or false, got {clear!r}")
-        bank = None
+        force = request.get("force", False)
+        if force is not True and force is not False:
+            raise ValueError(f"'force' must be true or false, got {force!r}")
+        bank, design = None, None
         if not clear:
             if request.get("format") != formats.DESIGN:
                 return {
@@ -412,6 +274,22 @@ class StageService:
                 bank = formats.read_design(request, "optimized")
             except formats.UncertifiedBankError as exc:
                 return {"ok": False, "error": f"filter refused: {exc}"}
+            unknown = [a for a in bank.axes if a not in AXES]
+            if unknown:
+                raise ValueError(f"'filters.optimized' has axes {unknown} that this stage does not have")
+            mismatches = self._design_mismatches(request)
+            if mismatches and not force:
+                return {
+                    "ok": False,
+                    "error": "filter refused: " + "; ".join(mismatches) + ' (send it with "force": true '
+                    "to install it anyway)",
+                }
+            provenance = request.get("provenance")
+            design = {
+                "provenance": provenance if isinstance(provenance, dict) else None,
+                "forced": bool(mismatches),
+                "overridden": mismatches,
+            }
             if (refusal := self._filter_refusal()) is not None:  # before the costly check
                 return refusal
             radius = closed_loop_radius(self.loop, bank)
@@ -426,7 +304,25 @@ class StageService:
                 return refusal
             self.loop.install_filter(bank)
             self._filter_json = None if bank is None else bank.to_json()
-            return {"ok": True, "filter": self._filter_json}
+            self._design = design
+            if design is not None and design["forced"]:
+                log.warning(
+                    "stage %s: design installed by force: %s", self.stage_id, "; ".join(design["overridden"])
+                )
+            return {"ok": True, "filter": self._filter_json, "design": design}
+
+    def _design_mismatches(self, request: dict) -> list[str]:
+        """Why a design result was not made for this stage (its axis set, the stage of its data)."""
+        out = []
+        axes = request.get("axes")
+        if isinstance(axes, list) and set(axes) != set(AXES):
+            out.append(f"the design was made for axes {axes}, this stage has {list(AXES)}")
+        provenance = request.get("provenance")
+        stages = provenance.get("stages") if isinstance(provenance, dict) else None
+        if isinstance(stages, list) and stages and stages != [self.stage_id]:
+            names = ", ".join(str(s) for s in stages)
+            out.append(f"the design was made from data of stage {names}, this is stage {self.stage_id}")
+        return out
 
     def _filter_refusal(self, locked: bool = False) -> dict | None:
         if not locked:
@@ -452,6 +348,9 @@ class StageService:
             return {
                 "ok": True,
                 "stage": self.stage_id,
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "listen": list(self.listen),
                 "state": "failed" if failure else ("running" if current else "idle"),
                 "error": failure,
                 "current": current,
@@ -461,6 +360,7 @@ class StageService:
                 "paced": self.paced,
                 "max_experiment_s": self.max_experiment_s,
                 "filter": self._filter_json,
+                "design": self._design,
                 "published": self.publisher.published,
                 "dropped": self.publisher.dropped,
                 "history": [e.summary() for e in self._history],
@@ -527,6 +427,7 @@ class StageService:
                 shutting_down = self._stop.is_set()
                 if not shutting_down:  # from here on the experiment is no longer "queued"
                     self._current, exp.state, exp.filter = exp, "running", self._filter_json
+                    exp.design = self._design
             if shutting_down:
                 self._end(exp, "stopped", "the stage shut down before the experiment started", counts)
                 continue
@@ -545,25 +446,26 @@ class StageService:
             self._end(exp, state, error, counts)
 
     def _end(self, exp: Experiment, state: str, error: str | None, counts: dict) -> None:
-        """Mark the experiment ended (so it no longer counts as busy), then queue its end record."""
+        """Mark the experiment ended (so it no longer counts as busy, and ``status`` shows its end
+        record), then queue the record behind its batches."""
+        record = bus.experiment_record(
+            self.stage_id,
+            exp.id,
+            state,
+            error=error,
+            samples=counts["samples"],
+            batches=counts["batches"],
+            filter=exp.filter,
+            design=exp.design,
+        )
         with self._lock:
-            exp.state, exp.error = state, error
+            exp.state, exp.error, exp.record = state, error, record
             if exp in self._active:
                 self._active.remove(exp)
             if self._current is exp:
                 self._current = None
             exp.plan = None  # the history keeps summaries, not plans
-        self.publisher.finish(
-            bus.experiment_record(
-                self.stage_id,
-                exp.id,
-                state,
-                error=error,
-                samples=counts["samples"],
-                batches=counts["batches"],
-                filter=exp.filter,
-            )
-        )
+        self.publisher.finish(record)
 
     def _run(self, exp: Experiment, counts: dict) -> RunStats:
         """Run one experiment, publishing every batch; the final batch is flagged ``last``."""
@@ -594,18 +496,24 @@ def serve(
     batch_s: float = 0.01,
     stop: threading.Event | None = None,
 ) -> None:
-    """Run one stage service until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM)."""
-    import zenoh
+    """Run one stage service until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM).
 
+    Raises ``bus.DuplicateIdError`` (before the FMU is built) if a stage with this id is alive on
+    the bus; warns if nobody can reach it (no endpoint) or a connect endpoint is unreachable."""
     stop = stop or threading.Event()
-    with (
-        StageLoop(rate_hz=rate_hz, seed=seed, noise=noise, disturbances=disturbances) as loop,
-        zenoh.open(bus.zenoh_config(mode, listen, connect)) as session,
-    ):
-        service = StageService(session, stage_id, loop, paced=paced, batch_s=batch_s)
-        service.start()
-        log.info("stage %s running (%s Hz, %s)", stage_id, rate_hz, "paced" if paced else "free-running")
-        try:
-            stop.wait()
-        finally:
-            service.close()
+    with bus.open_session(bus.zenoh_config(mode, listen, connect)) as session:
+        for warning in bus.reachability_warnings(session, f"stage {stage_id}", listen, connect):
+            log.warning("%s", warning)
+        bus.refuse_duplicate(
+            session, bus.stage_key(stage_id), bus.stage_cmd_key(stage_id, "status"), f"stage {stage_id}"
+        )
+        with StageLoop(rate_hz=rate_hz, seed=seed, noise=noise, disturbances=disturbances) as loop:
+            service = StageService(
+                session, stage_id, loop, paced=paced, batch_s=batch_s, listen=tuple(listen)
+            )
+            service.start()
+            log.info("stage %s running (%s Hz, %s)", stage_id, rate_hz, "paced" if paced else "free-running")
+            try:
+                stop.wait()
+            finally:
+                service.close()
