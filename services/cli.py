@@ -28,7 +28,8 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from stagehil.design.cli import run_design
 
     return run_design(
-        frd_paths=args.frd, spectra_path=args.spectra, config_path=args.config, out=args.out, quiet=args.quiet
+        frd_paths=args.frd, spectra_path=args.spectra, config_path=args.config, out=args.out, quiet=args.quiet,
+        report_dir=args.report,
     )
 
 
@@ -252,6 +253,56 @@ def _add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "p
     )
 
 
+# --- rerun recordings and the experiment report (stagehil.viz) -----------------------------------
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from stagehil.viz.cli import run_report
+
+    return run_report(args.design, args.out, args.frd, args.spectra, args.after, args.config, args.stage_rate)
+
+
+def _cmd_viz_record(args: argparse.Namespace) -> int:
+    """``stagehil viz record``: 0 when stopped, 2 bad input (id, endpoint, --out), 1 failure."""
+    from stagehil.viz.cli import run_record
+
+    cmd = "viz record"
+    if (code := _bad_stage_id(cmd, args.stage)) is not None:
+        return code
+    config, code = _zenoh_config(cmd, args)
+    if code is not None:
+        return code
+    port = args.serve_port if args.serve else None
+    return run_record(args.stage, args.out, config, port, args.experiments, _stop_on_signals())
+
+
+def _add_viz_commands(sub) -> None:
+    """``stagehil report`` and ``stagehil viz record``."""
+    report = sub.add_parser("report", help="a design's report: report.rrd, report.md and PNG figures")
+    report.add_argument("--design", type=Path, required=True, help="result.json of stagehil design")
+    report.add_argument("--frd", type=Path, default=None, help="the FRD the design was made from")
+    report.add_argument("--spectra", type=Path, default=None, help="error spectra without filters (E0)")
+    report.add_argument("--after", type=Path, default=None, help="error spectra measured with the filters")
+    report.add_argument("--config", type=Path, default=None, help="design.toml (v_s, v_u, scaling)")
+    report.add_argument("--stage-rate", type=float, default=None, metavar="HZ",
+                        help="overlay the exact G of the simulated stage at this loop rate")
+    report.add_argument("--out", type=Path, required=True, help="directory to write into")
+    report.set_defaults(func=_cmd_report)
+
+    viz = sub.add_parser("viz", help="rerun recordings")
+    viz_sub = viz.add_subparsers(dest="viz_command", required=True)
+    rec = viz_sub.add_parser("record", help="record a stage's signals and experiments live into an .rrd")
+    rec.add_argument("--stage", required=True, help="stage id")
+    rec.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
+    rec.add_argument("--serve", action="store_true",
+                     help="also stream to a rerun gRPC server on 127.0.0.1 (viewers: rerun --connect URL)")
+    rec.add_argument("--serve-port", type=int, default=9876, help="port of that server (default 9876)")
+    rec.add_argument("--experiments", type=int, default=None, metavar="N",
+                     help="stop after N end-of-experiment records (default: run until SIGINT/SIGTERM)")
+    _add_zenoh_arguments(rec)
+    rec.set_defaults(func=_cmd_viz_record)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every sub-command registered."""
     parser = argparse.ArgumentParser(prog="stagehil", description=__doc__)
@@ -269,6 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     design.add_argument("--config", type=Path, required=True, help="design.toml")
     design.add_argument("--out", type=Path, required=True, help="result.json to write")
     design.add_argument("--quiet", action="store_true", help="no progress lines")
+    design.add_argument("--report", type=Path, default=None, metavar="DIR",
+                        help="also write the report (report.rrd, report.md, figures) into DIR")
     design.set_defaults(func=_cmd_design)
 
     filters = sub.add_parser("filters", help="resonant filter banks")
@@ -339,6 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--params", type=Path, default=None, help="stage.toml (default: stage_fmu/stage.toml)"
     )
     fmu_build.set_defaults(func=_cmd_fmu_build)
+    _add_viz_commands(sub)
     return parser
 
 

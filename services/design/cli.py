@@ -26,10 +26,21 @@ def _progress(it: Iterate) -> None:
 
 
 def run_design(
-    frd_paths: Sequence[Path], spectra_path: Path, config_path: Path, out: Path, quiet: bool = False
+    frd_paths: Sequence[Path],
+    spectra_path: Path,
+    config_path: Path,
+    out: Path,
+    quiet: bool = False,
+    report_dir: Path | None = None,
 ) -> int:
-    """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input)."""
+    """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input). ``report_dir``:
+    also write the report there (``stagehil.viz.report``) right after the design."""
     problem = unwritable_reason(out)
+    if problem is None and report_dir is not None:
+        from stagehil.viz.cli import report_dir_problem
+
+        problem = report_dir_problem(report_dir)
+        problem = problem and f"--report {report_dir}: {problem}"
     if problem:
         print(f"stagehil design: error: {problem}", file=sys.stderr)
         return 2
@@ -58,6 +69,14 @@ def run_design(
         f"{result.ccp.status}: {result.ccp.message}; {len(result.ccp.iterations) - 1} iterations, "
         f"{result.elapsed_s:.3f} s -> {out}"
     )
+    if report_dir is not None:
+        from stagehil.viz.report import ReportInputs, write_report
+
+        cfg = result.config
+        written = write_report(
+            report_dir, ReportInputs(result.to_json(), frds[0], spectra, v_s=cfg.v_s, v_u=cfg.v_u, scaling=cfg.scaling)
+        )
+        print(f"report -> {written['md']}, {written['rrd']} and {len(written) - 2} figures")
     if not result.ok:
         print(f"stagehil design: error: {result.ccp.message}", file=sys.stderr)
         return 1
