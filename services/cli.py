@@ -28,7 +28,11 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from stagehil.design.cli import run_design
 
     return run_design(
-        frd_paths=args.frd, spectra_path=args.spectra, config_path=args.config, out=args.out, quiet=args.quiet,
+        frd_paths=args.frd,
+        spectra_path=args.spectra,
+        config_path=args.config,
+        out=args.out,
+        quiet=args.quiet,
         report_dir=args.report,
     )
 

@@ -1,4 +1,5 @@
-"""The live recorder as a separate process: a real stage over loopback Zenoh, read back with rerun's reader."""
+"""The live recorder as a separate process: a real stage over loopback Zenoh; the recording read back
+with rerun's reader."""
 
 from __future__ import annotations
 
@@ -41,7 +42,9 @@ def _excite_spec(periods: int = 5) -> dict:
 def _listening_addresses(port: int) -> set[str]:
     """Local IPv4 addresses with a socket listening on ``port`` (from /proc/net/tcp)."""
     found = set()
-    for line in open("/proc/net/tcp").read().splitlines()[1:]:
+    with open("/proc/net/tcp") as f:
+        table = f.read().splitlines()[1:]
+    for line in table:
         local, state = line.split()[1], line.split()[3]
         addr, p = local.split(":")
         if state == "0A" and int(p, 16) == port:
@@ -74,13 +77,27 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
             out, log = tmp_path / "run.rrd", tmp_path / "record.log"
             serve_port = free_port()
             rec_proc = start_service(
-                "viz", "record", "--stage", "v14", "--connect", f"tcp/127.0.0.1:{port}", "--out", str(out),
-                "--experiments", "1", "--serve", "--serve-port", str(serve_port), log_path=log,
+                "viz",
+                "record",
+                "--stage",
+                "v14",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+                "--out",
+                str(out),
+                "--experiments",
+                "1",
+                "--serve",
+                "--serve-port",
+                str(serve_port),
+                log_path=log,
             )
             procs.append(rec_proc)
             _wait_for(log, "recording stage v14", rec_proc)
             assert _listening_addresses(serve_port) == {"127.0.0.1"}  # the gRPC server: loopback only
-            reply = query(session, bus.stage_cmd_key("v14", "excite"), {"spec": _excite_spec(), "experiment": "e14"})
+            reply = query(
+                session, bus.stage_cmd_key("v14", "excite"), {"spec": _excite_spec(), "experiment": "e14"}
+            )
             assert reply["ok"], reply
             record = collector.wait_record("e14", 120)
             assert record["state"] == "done"
@@ -93,8 +110,9 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
         stop_all(procs)
     data = np.concatenate([b.data for b in batches])
     assert data.shape[0] == record["samples"] == 5000
-    assert f"recorded {data.shape[0]} samples in {len(batches)} batches, 1 experiment(s) e14; 0 batch(es) lost" in (
-        log.read_text()
+    assert (
+        f"recorded {data.shape[0]} samples in {len(batches)} batches, 1 experiment(s) e14; 0 batch(es) lost"
+        in (log.read_text())
     )
     ents = read_rrd(out)
     t_ns = np.round(data[:, 0] * 1e9).astype(np.int64)
@@ -107,7 +125,9 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
     _, phase = ents["/stage/v14/phase"].scalars("stage_time")
     assert set(phase) == {bus.PHASES.index("excite")}
     assert ents["/stage/v14/state/phase"].data["StateChange:state"] == [["excite"]]
-    assert ents["/stage/v14/experiments"].data["TextLog:text"] == [[f"e14: done, 5000 samples, {len(batches)} batches"]]
+    assert ents["/stage/v14/experiments"].data["TextLog:text"] == [
+        [f"e14: done, 5000 samples, {len(batches)} batches"]
+    ]
     assert blueprint_count(out) == 1
     ok, text = verify(out)
     assert ok, text

@@ -73,9 +73,14 @@ def run_design(
         from stagehil.viz.report import ReportInputs, write_report
 
         cfg = result.config
-        written = write_report(
-            report_dir, ReportInputs(result.to_json(), frds[0], spectra, v_s=cfg.v_s, v_u=cfg.v_u, scaling=cfg.scaling)
+        inputs = ReportInputs(
+            result.to_json(), frds[0], spectra, v_s=cfg.v_s, v_u=cfg.v_u, scaling=cfg.scaling
         )
+        try:
+            written = write_report(report_dir, inputs)
+        except (OSError, ValueError) as exc:
+            print(f"stagehil design: error: --report {report_dir}: {exc}", file=sys.stderr)
+            return 1
         print(f"report -> {written['md']}, {written['rrd']} and {len(written) - 2} figures")
     if not result.ok:
         print(f"stagehil design: error: {result.ccp.message}", file=sys.stderr)

@@ -61,8 +61,14 @@ def design_summary(result: Mapping) -> DesignSummary:
         if not isinstance(it.get("k"), int) or not isinstance(it.get("gamma"), (int, float, type(None))):
             raise ValueError(f"design result iteration {it!r} needs an integer 'k' and a number 'gamma'")
     return DesignSummary(
-        axes, banks, metrics, stability, iterations,
-        str(result.get("status", "")), str(result.get("message", "")), str(result.get("objective", "")),
+        axes,
+        banks,
+        metrics,
+        stability,
+        iterations,
+        str(result.get("status", "")),
+        str(result.get("message", "")),
+        str(result.get("objective", "")),
     )
 
 
@@ -76,7 +82,10 @@ def plot_grid(frd: FRD, banks: Sequence[FilterBank], points_per_decade: int = 20
     (a ``zeta = 0.01`` peak is narrower than most FRD spacings), inside the FRD band (Hz)."""
     f = frd.freq_hz
     lo = max(f[0], 1e-6)
-    parts = [f, np.logspace(np.log10(lo), np.log10(f[-1]), max(2, int(points_per_decade * np.log10(f[-1] / lo))))]
+    parts = [
+        f,
+        np.logspace(np.log10(lo), np.log10(f[-1]), max(2, int(points_per_decade * np.log10(f[-1] / lo)))),
+    ]
     for bank in banks:
         for res in bank.filters.values():
             for r in res:
@@ -95,7 +104,7 @@ class DesignCurves:
     F: dict[str, np.ndarray]  # setting -> (n_f, n)
     siso_s: dict[str, np.ndarray]  # setting -> (n_f, n) |1 / (1 + G_kk F_k)|
     s_max: dict[str, np.ndarray]  # designed axis -> (n_f,) upper bound on |S| (1 / |w_s|)
-    s_min: dict[str, np.ndarray]  # designed axis -> (n_f,) lower bound on |S| (1 / |w_u|), if v_u
+    s_min: dict[str, np.ndarray]  # designed axis -> (n_f,) lower bound on |S| (1 / |w_u|; NaN where none)
     det: dict[str, np.ndarray]  # "initial" | "optimized" -> (n_f,) det(I + T (F - I))
     loci: dict[str, np.ndarray]  # setting -> (n_f, n) eigenvalues of G F, tracked
 
@@ -121,8 +130,8 @@ def design_curves(
         for axis in banks["optimized"].axes:
             ws, wu = sensitivity_weights(gkk[:, frd.axes.index(axis)], v_s, v_u)
             s_max[axis] = 1.0 / ws
-            if wu is not None:
-                s_min[axis] = 1.0 / wu
+            if wu is not None:  # the bound holds below the sensitivity peak only
+                s_min[axis] = np.where(np.isfinite(wu), 1.0 / wu, np.nan)
     T = np.linalg.solve(np.eye(n) + G, G)
     det = {k: np.linalg.det(np.eye(n) + T * (F[k] - 1.0)[:, None, :]) for k in DESIGNED}
     loci = {k: eigenvalue_loci(G, v) for k, v in F.items()}
@@ -146,8 +155,13 @@ def spectra_curves(spectra: Spectra) -> SpectraCurves:
     E = spectra.spectra
     cas = cumulative_amplitude_spectrum(E)
     return SpectraCurves(
-        spectra.freq_hz, spectra.outputs, spectra.regions, np.abs(E), cas,
-        np.sqrt(np.mean(cas**2, axis=2)), rms_over_regions(E),
+        spectra.freq_hz,
+        spectra.outputs,
+        spectra.regions,
+        np.abs(E),
+        cas,
+        np.sqrt(np.mean(cas**2, axis=2)),
+        rms_over_regions(E),
     )
 
 
@@ -162,7 +176,9 @@ def predicted_spectra(frd: FRD, before: Spectra, bank: FilterBank | None) -> Spe
     G = pair(frd, before)
     F = None if bank is None else bank.response(before.freq_hz, before.outputs)
     E = predicted_error(G, F, disturbance(G, before.spectra))
-    return Spectra(before.freq_hz, E, before.outputs, before.regions, source=f"predicted from {before.source}")
+    return Spectra(
+        before.freq_hz, E, before.outputs, before.regions, source=f"predicted from {before.source}"
+    )
 
 
 def measured_table(before: Spectra, after: Spectra | None, method: str = "rms") -> dict[str, dict]:
@@ -172,10 +188,16 @@ def measured_table(before: Spectra, after: Spectra | None, method: str = "rms") 
     ``100 sqrt(fro_integral(after) / fro_integral(before))`` on the common grid."""
     w = scaling(before.spectra, method)
     ref = fro_integral(before.spectra, w)
-    rows = {"without": {"rms": dict(zip(before.outputs, rms_over_regions(before.spectra).tolist(), strict=True)),
-                        "fro_pct": 100.0}}
+    rows = {
+        "without": {
+            "rms": dict(zip(before.outputs, rms_over_regions(before.spectra).tolist(), strict=True)),
+            "fro_pct": 100.0,
+        }
+    }
     if after is not None:
-        if after.outputs != before.outputs or not np.allclose(after.freq_hz, before.freq_hz, rtol=1e-9, atol=0):
+        if after.outputs != before.outputs or not np.allclose(
+            after.freq_hz, before.freq_hz, rtol=1e-9, atol=0
+        ):
             raise ValueError(
                 f"{after.source}: the 'after' spectra must have the outputs and grid of {before.source}"
             )
@@ -186,7 +208,9 @@ def measured_table(before: Spectra, after: Spectra | None, method: str = "rms") 
     return rows
 
 
-def time_series(spectra: Spectra, duration_s: float = 0.5, samples: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+def time_series(
+    spectra: Spectra, duration_s: float = 0.5, samples: int = 2000
+) -> tuple[np.ndarray, np.ndarray]:
     """``(t, e)``: the in-band error rebuilt from the line spectra, ``e(t) = sum_k Re(E_k e^{j 2 pi f_k t})``
     for every output and region, (samples,) and (samples, n_y, n_e)."""
     t = np.linspace(0.0, duration_s, samples, endpoint=False)

@@ -66,9 +66,10 @@ def _line(entity: str, name: str, color: Sequence[int], width: float = 1.5) -> S
 
 
 def _on_frequency(entity: str, freq_hz: np.ndarray, values: np.ndarray) -> Columns:
-    """Scalars on ``log_frequency``; lines that round to the same micro-decade keep the first."""
+    """Scalars on ``log_frequency``; lines that round to the same micro-decade keep the first,
+    non-finite values (a bound that does not apply there) are left out."""
     idx = paths.log_frequency_index(freq_hz)
-    keep = np.concatenate([[True], np.diff(idx) != 0])
+    keep = np.concatenate([[True], np.diff(idx) != 0]) & np.isfinite(values)
     return _scalars(entity, paths.LOG_FREQUENCY, "sequence", idx[keep], np.asarray(values)[keep])
 
 
@@ -86,7 +87,9 @@ def stage_styles(stage: str) -> list[Static]:
     out = []
     for group in GROUPS:
         for axis in AXES:
-            out.append(_line(paths.stage_signal(stage, group, axis), f"{group} {axis}", AXIS_COLORS[axis], 1.0))
+            out.append(
+                _line(paths.stage_signal(stage, group, axis), f"{group} {axis}", AXIS_COLORS[axis], 1.0)
+            )
     for name in ("region", "phase"):
         out.append(_line(paths.stage_scalar(stage, name), name, COLORS["marker"], 1.0))
     return out
@@ -108,8 +111,15 @@ def stage_columns(
     for group in GROUPS:
         start = bus.COLUMNS.index(f"{group}.{AXES[0]}")
         for j, axis in enumerate(AXES):
-            items.append(_scalars(paths.stage_signal(stage, group, axis), paths.STAGE_TIME, "duration", t,
-                                  data[:, start + j]))
+            items.append(
+                _scalars(
+                    paths.stage_signal(stage, group, axis),
+                    paths.STAGE_TIME,
+                    "duration",
+                    t,
+                    data[:, start + j],
+                )
+            )
     region = np.round(data[:, bus.COLUMNS.index("region")]).astype(int)
     phase = np.round(data[:, bus.COLUMNS.index("phase")]).astype(int)
     items.append(_scalars(paths.stage_scalar(stage, "region"), paths.STAGE_TIME, "duration", t, region))
@@ -119,8 +129,15 @@ def stage_columns(
         change = np.flatnonzero(np.diff(np.concatenate([[values[0] - 1 if prev is None else prev], values])))
         if change.size:
             states = [label(int(v)) for v in values[change]]
-            items.append(Columns(paths.stage_state(stage, name), paths.STAGE_TIME, "duration", t[change],
-                                 rr.StateChange.columns(state=states)))
+            items.append(
+                Columns(
+                    paths.stage_state(stage, name),
+                    paths.STAGE_TIME,
+                    "duration",
+                    t[change],
+                    rr.StateChange.columns(state=states),
+                )
+            )
     return items, (int(region[-1]), int(phase[-1]))
 
 
@@ -141,9 +158,18 @@ def experiment_columns(stage: str, records: Sequence[dict], t: Sequence[float]) 
         + (f" ({r['error']})" if r.get("error") else "")
         for r in records
     ]
-    level = ["INFO" if r["state"] == "done" else "WARN" if r["state"] == "stopped" else "ERROR" for r in records]
-    return [Columns(paths.stage_experiments(stage), paths.STAGE_TIME, "duration", np.asarray(t, dtype=float),
-                    rr.TextLog.columns(text=text, level=level))]
+    level = [
+        "INFO" if r["state"] == "done" else "WARN" if r["state"] == "stopped" else "ERROR" for r in records
+    ]
+    return [
+        Columns(
+            paths.stage_experiments(stage),
+            paths.STAGE_TIME,
+            "duration",
+            np.asarray(t, dtype=float),
+            rr.TextLog.columns(text=text, level=level),
+        )
+    ]
 
 
 # --- FRD ---------------------------------------------------------------------------------------
@@ -199,8 +225,10 @@ def spectra_items(label: str, curves: SpectraCurves) -> list[Item]:
         for e, region in enumerate(curves.regions):
             for kind, values in (("error", curves.magnitude), ("cas", curves.cas)):
                 entity = paths.spectra(label, kind, axis, region)
-                items += [_line(entity, f"{kind} {axis} {region} ({label})", color, 1.0),
-                          _on_frequency(entity, curves.freq_hz, values[:, i, e])]
+                items += [
+                    _line(entity, f"{kind} {axis} {region} ({label})", color, 1.0),
+                    _on_frequency(entity, curves.freq_hz, values[:, i, e]),
+                ]
     return items
 
 
@@ -215,15 +243,21 @@ def inverse_disturbance_items(
     items: list[Item] = []
     for k, axis in enumerate(axes):
         entity = paths.spectra(label, "inverse_disturbance", axis)
-        items += [_line(entity, f"||D+[:, {axis}]||", COLORS["measured"]),
-                  _on_frequency(entity, freq_hz, inverse[:, k])]
+        items += [
+            _line(entity, f"||D+[:, {axis}]||", COLORS["measured"]),
+            _on_frequency(entity, freq_hz, inverse[:, k]),
+        ]
         fr = np.asarray(sorted(resonances.get(axis, ())), dtype=float)
         fr = fr[(fr >= freq_hz[0]) & (fr <= freq_hz[-1])]
         if fr.size:
             marks = f"{entity}/resonances"
             items += [
-                Static(marks, rr.SeriesPoints(names="resonances", colors=[COLORS["resonance"]],
-                                              markers="diamond", marker_sizes=6.0)),
+                Static(
+                    marks,
+                    rr.SeriesPoints(
+                        names="resonances", colors=[COLORS["resonance"]], markers="diamond", marker_sizes=6.0
+                    ),
+                ),
                 _on_frequency(marks, fr, np.interp(fr, freq_hz, inverse[:, k])),
             ]
     return items
@@ -236,9 +270,16 @@ def gamma_items(summary: DesignSummary) -> list[Item]:
     its = [it for it in summary.iterations if it.get("gamma") is not None]
     if not its:
         return []
-    return [_line(paths.design("gamma"), "gamma", COLORS["optimized"]),
-            _scalars(paths.design("gamma"), paths.ITERATION, "sequence",
-                     np.array([it["k"] for it in its], dtype=np.int64), np.array([it["gamma"] for it in its]))]
+    return [
+        _line(paths.design("gamma"), "gamma", COLORS["optimized"]),
+        _scalars(
+            paths.design("gamma"),
+            paths.ITERATION,
+            "sequence",
+            np.array([it["k"] for it in its], dtype=np.int64),
+            np.array([it["gamma"] for it in its]),
+        ),
+    ]
 
 
 def sensitivity_items(curves: DesignCurves, axes: Sequence[str]) -> list[Item]:
@@ -248,14 +289,22 @@ def sensitivity_items(curves: DesignCurves, axes: Sequence[str]) -> list[Item]:
         k = curves.axes.index(axis)
         for setting in paths.SETTINGS:
             entity = paths.design("sensitivity", axis, setting)
-            items += [_line(entity, f"|S| {setting}", COLORS[setting]),
-                      _on_frequency(entity, curves.freq_hz, db(curves.siso_s[setting][:, k]))]
+            items += [
+                _line(entity, f"|S| {setting}", COLORS[setting]),
+                _on_frequency(entity, curves.freq_hz, db(curves.siso_s[setting][:, k])),
+            ]
         for name, bounds in (("bound_ws", curves.s_max), ("bound_vu", curves.s_min)):
             if axis in bounds:
                 entity = paths.design("sensitivity", axis, name)
-                items += [_line(entity, "1 / |w_s|" if name == "bound_ws" else "1 / |w_u|",
-                                COLORS["bound"] if name == "bound_ws" else COLORS["bound_vu"], 1.0),
-                          _on_frequency(entity, curves.freq_hz, db(bounds[axis]))]
+                items += [
+                    _line(
+                        entity,
+                        "1 / |w_s|" if name == "bound_ws" else "1 / |w_u|",
+                        COLORS["bound"] if name == "bound_ws" else COLORS["bound_vu"],
+                        1.0,
+                    ),
+                    _on_frequency(entity, curves.freq_hz, db(bounds[axis])),
+                ]
     return items
 
 
@@ -266,27 +315,46 @@ def _plane(z: np.ndarray) -> np.ndarray:
 
 def nyquist_items(curves: DesignCurves, stability: Mapping[str, Mapping]) -> list[Item]:
     """``det(I + T(F - I))`` over the band and its mirror image, with the winding number."""
-    items: list[Item] = [Static(paths.design("nyquist", "origin"),
-                                rr.Points2D([[0.0, 0.0]], colors=[COLORS["bound"]], radii=0.01, labels="0"))]
+    items: list[Item] = [
+        Static(
+            paths.design("nyquist", "origin"),
+            rr.Points2D([[0.0, 0.0]], colors=[COLORS["bound"]], radii=0.01, labels="0"),
+        )
+    ]
     for setting, d in curves.det.items():
         cert = stability.get(setting, {})
         label = f"{setting}: winding {cert.get('winding_number')}, {cert.get('verdict', '?')}"
         closed = np.concatenate([d, np.conj(d[::-1])])
-        items.append(Static(paths.design("nyquist", setting),
-                            rr.LineStrips2D([_plane(closed)], colors=[COLORS[setting]], labels=label,
-                                            radii=0.002)))
+        items.append(
+            Static(
+                paths.design("nyquist", setting),
+                rr.LineStrips2D([_plane(closed)], colors=[COLORS[setting]], labels=label, radii=0.002),
+            )
+        )
     return items
 
 
 def loci_items(curves: DesignCurves) -> list[Item]:
     """Eigenvalue loci of ``G F`` per setting (one strip per tracked eigenvalue) and the point -1."""
-    items: list[Item] = [Static(paths.design("loci", "critical"),
-                                rr.Points2D([[-1.0, 0.0]], colors=[COLORS["bound"]], radii=0.02, labels="-1"))]
+    items: list[Item] = [
+        Static(
+            paths.design("loci", "critical"),
+            rr.Points2D([[-1.0, 0.0]], colors=[COLORS["bound"]], radii=0.02, labels="-1"),
+        )
+    ]
     for setting, lam in curves.loci.items():
         for k in range(lam.shape[1]):
-            items.append(Static(paths.design("loci", setting, str(k)),
-                                rr.LineStrips2D([_plane(lam[:, k])], colors=[COLORS[setting]],
-                                                labels=f"{setting} eigenvalue {k}", radii=0.002)))
+            items.append(
+                Static(
+                    paths.design("loci", setting, str(k)),
+                    rr.LineStrips2D(
+                        [_plane(lam[:, k])],
+                        colors=[COLORS[setting]],
+                        labels=f"{setting} eigenvalue {k}",
+                        radii=0.002,
+                    ),
+                )
+            )
     return items
 
 

@@ -27,7 +27,9 @@ def _frd_std(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
             return None
         std = np.asarray(data["std"], dtype=float)
     if std.shape != shape or np.any(~np.isfinite(std)) or np.any(std < 0):
-        raise DataError(f"{path}: 'std' must be finite, >= 0 and of the response's shape {shape}, got {std.shape}")
+        raise DataError(
+            f"{path}: 'std' must be finite, >= 0 and of the response's shape {shape}, got {std.shape}"
+        )
     return std
 
 
@@ -144,14 +146,17 @@ def run_record(
         print(f"recording stage {stage} -> {out}{where}", flush=True)
 
     try:
-        stats = record(stage, out, zenoh_config, stop, serve_port=serve_port, experiments=experiments, on_ready=ready)
+        stats = record(
+            stage, out, zenoh_config, stop, serve_port=serve_port, experiments=experiments, on_ready=ready
+        )
     except zenoh.ZError as exc:
         return _error(cmd, f"zenoh: {exc}", 1)
     except OSError as exc:
         return _error(cmd, exc, 1)
     print(
         f"recorded {stats.samples} samples in {stats.batches} batches, {stats.records} experiment(s) "
-        f"{', '.join(stats.experiments)}; {stats.lost_batches} batch(es) lost, {stats.undecodable} undecodable "
+        f"{', '.join(stats.experiments)}; {stats.lost_batches} batch(es) lost, "
+        f"{stats.undecodable} undecodable "
         f"-> {out}",
         flush=True,
     )

@@ -13,6 +13,7 @@ from stagehil.viz.analysis import DesignCurves, SpectraCurves
 from stagehil.viz.style import mpl
 
 SETTING_LABEL = {"without": "w/o", "initial": "ini", "optimized": "opt"}
+WIDTH = {"without": 2.6, "initial": 1.8, "optimized": 1.0}  # drawn in this order: each one stays visible
 
 
 def _figure(n: int, width: float = 6.0, height: float = 2.4, cols: int = 1) -> tuple[Figure, list]:
@@ -35,7 +36,11 @@ def _resonance_lines(ax, freqs: Sequence[float]) -> None:
 
 
 def inverse_disturbance_figure(
-    path: Path, freq_hz: np.ndarray, inverse: np.ndarray, axes: Sequence[str], resonances: Mapping[str, Sequence[float]]
+    path: Path,
+    freq_hz: np.ndarray,
+    inverse: np.ndarray,
+    axes: Sequence[str],
+    resonances: Mapping[str, Sequence[float]],
 ) -> Path:
     """Fig. 8: ``||D^+[:, k]||`` per axis, the chosen resonances dotted and marked."""
     fig, axs = _figure(len(axes))
@@ -53,22 +58,40 @@ def inverse_disturbance_figure(
     return _save(fig, path)
 
 
-def sensitivity_figure(path: Path, curves: DesignCurves, axes: Sequence[str],
-                       resonances: Mapping[str, Sequence[float]]) -> Path:
+def sensitivity_figure(
+    path: Path, curves: DesignCurves, axes: Sequence[str], resonances: Mapping[str, Sequence[float]]
+) -> Path:
     """Fig. 9: SISO ``|S|`` without / initial / optimized and the bounds, per designed axis."""
     fig, axs = _figure(len(axes))
     f = curves.freq_hz
     for ax, axis in zip(axs, axes, strict=True):
         k = curves.axes.index(axis)
         for setting in ("without", "initial", "optimized"):
-            ax.semilogx(f, 20 * np.log10(curves.siso_s[setting][:, k]), color=mpl(setting), linewidth=1.2,
-                        label=SETTING_LABEL[setting])
+            ax.semilogx(
+                f,
+                20 * np.log10(curves.siso_s[setting][:, k]),
+                color=mpl(setting),
+                linewidth=WIDTH[setting],
+                label=SETTING_LABEL[setting],
+            )
         if axis in curves.s_max:
-            ax.semilogx(f, 20 * np.log10(curves.s_max[axis]), color=mpl("bound"), linestyle="--", linewidth=1.0,
-                        label="1/|w_s|")
+            ax.semilogx(
+                f,
+                20 * np.log10(curves.s_max[axis]),
+                color=mpl("bound"),
+                linestyle="--",
+                linewidth=1.0,
+                label="1/|w_s|",
+            )
         if axis in curves.s_min:
-            ax.semilogx(f, 20 * np.log10(curves.s_min[axis]), color=mpl("bound_vu"), linestyle="--",
-                        linewidth=1.0, label="1/|w_u|")
+            ax.semilogx(
+                f,
+                20 * np.log10(curves.s_min[axis]),
+                color=mpl("bound_vu"),
+                linestyle="--",
+                linewidth=1.0,
+                label="1/|w_u|",
+            )
         _resonance_lines(ax, resonances.get(axis, ()))
         ax.set_ylabel(f"|S| {axis} (dB)")
         ax.grid(True, which="both", alpha=0.3)
@@ -96,10 +119,14 @@ def nyquist_figure(path: Path, curves: DesignCurves, axes: Sequence[str]) -> Pat
         k = curves.axes.index(axis)
         for setting in ("without", "initial", "optimized"):
             L = gkk[:, k] * curves.F[setting][:, k]
-            ax.plot(L.real, L.imag, color=mpl(setting), linewidth=1.2, label=SETTING_LABEL[setting])
+            ax.plot(
+                L.real, L.imag, color=mpl(setting), linewidth=WIDTH[setting], label=SETTING_LABEL[setting]
+            )
         peak = float(np.max(curves.siso_s["optimized"][:, k]))
         t = np.linspace(0, 2 * np.pi, 200)
-        ax.plot(-1 + np.cos(t) / peak, np.sin(t) / peak, color=mpl("bound"), linewidth=0.8, label="1/max|S| opt")
+        ax.plot(
+            -1 + np.cos(t) / peak, np.sin(t) / peak, color=mpl("bound"), linewidth=0.8, label="1/max|S| opt"
+        )
         ax.plot([-1], [0], "k+", markersize=8)
         _limits(ax)
         ax.set_title(axis)
@@ -123,8 +150,13 @@ def loci_figure(path: Path, curves: DesignCurves, stability: Mapping[str, Mappin
     for setting, d in curves.det.items():
         closed = np.concatenate([d, np.conj(d[::-1])])
         cert = stability.get(setting, {})
-        ax.plot(closed.real, closed.imag, color=mpl(setting), linewidth=1.0,
-                label=f"{SETTING_LABEL[setting]}: winding {cert.get('winding_number')}")
+        ax.plot(
+            closed.real,
+            closed.imag,
+            color=mpl(setting),
+            linewidth=1.0,
+            label=f"{SETTING_LABEL[setting]}: winding {cert.get('winding_number')}",
+        )
     ax.plot([0], [0], "k+", markersize=8)
     _limits(ax, 2.5)
     ax.set_title("det(I + T(F - I))")
@@ -132,8 +164,14 @@ def loci_figure(path: Path, curves: DesignCurves, stability: Mapping[str, Mappin
     return _save(fig, path)
 
 
-def time_figure(path: Path, t: np.ndarray, before: np.ndarray, after: np.ndarray | None,
-                outputs: Sequence[str], region: str) -> Path:
+def time_figure(
+    path: Path,
+    t: np.ndarray,
+    before: np.ndarray,
+    after: np.ndarray | None,
+    outputs: Sequence[str],
+    region: str,
+) -> Path:
     """Fig. 12: the in-band error of one region rebuilt from its line spectra, before / after;
     ``before``/``after`` (n_t, n_y) in m or rad (drawn in nm / nrad)."""
     fig, axs = _figure(len(outputs))
@@ -149,20 +187,41 @@ def time_figure(path: Path, t: np.ndarray, before: np.ndarray, after: np.ndarray
     return _save(fig, path)
 
 
-def cas_figure(path: Path, before: SpectraCurves, after: SpectraCurves | None,
-               predicted: Mapping[str, SpectraCurves], resonances: Mapping[str, Sequence[float]]) -> Path:
+def cas_figure(
+    path: Path,
+    before: SpectraCurves,
+    after: SpectraCurves | None,
+    predicted: Mapping[str, SpectraCurves],
+    resonances: Mapping[str, Sequence[float]],
+) -> Path:
     """Fig. 13: cumulative amplitude spectrum over all regions per axis (nm / nrad): measured
     before (grey) and after (red), predicted initial / optimized dashed."""
     fig, axs = _figure(len(before.outputs))
     for k, (ax, axis) in enumerate(zip(axs, before.outputs, strict=True)):
-        ax.semilogx(before.freq_hz, 1e9 * before.cas_all[:, k], color=mpl("before"), linewidth=1.4,
-                    label="measured w/o")
+        ax.semilogx(
+            before.freq_hz,
+            1e9 * before.cas_all[:, k],
+            color=mpl("before"),
+            linewidth=1.4,
+            label="measured w/o",
+        )
         for setting, curves in predicted.items():
-            ax.semilogx(curves.freq_hz, 1e9 * curves.cas_all[:, k], color=mpl(setting), linestyle="--",
-                        linewidth=1.2, label=f"predicted {SETTING_LABEL[setting]}")
+            ax.semilogx(
+                curves.freq_hz,
+                1e9 * curves.cas_all[:, k],
+                color=mpl(setting),
+                linestyle="--",
+                linewidth=1.2,
+                label=f"predicted {SETTING_LABEL[setting]}",
+            )
         if after is not None:
-            ax.semilogx(after.freq_hz, 1e9 * after.cas_all[:, k], color=mpl("after"), linewidth=1.4,
-                        label="measured after")
+            ax.semilogx(
+                after.freq_hz,
+                1e9 * after.cas_all[:, k],
+                color=mpl("after"),
+                linewidth=1.4,
+                label="measured after",
+            )
         _resonance_lines(ax, resonances.get(axis, ()))
         ax.set_ylabel(f"CAS {axis} (n)")
         ax.grid(True, which="both", alpha=0.3)

@@ -48,7 +48,9 @@ class StageRecorder:
     pending. ``flush_rows``: rows per ``send_columns`` batch; ``flush_s``: the longest a row waits
     (wall time) before it is sent, for a live viewer."""
 
-    def __init__(self, rec: rr.RecordingStream, stage: str, flush_rows: int = 5000, flush_s: float = 0.25) -> None:
+    def __init__(
+        self, rec: rr.RecordingStream, stage: str, flush_rows: int = 5000, flush_s: float = 0.25
+    ) -> None:
         bus.stage_key(stage)  # validates the id
         self.rec = rec
         self.stage = stage
@@ -113,8 +115,13 @@ class StageRecorder:
         self.stats.flushes += 1
 
 
-def drain(subscriber, recorder: StageRecorder, stop: threading.Event,
-          done: Callable[[], bool] = lambda: False, idle_s: float = 0.002) -> None:
+def drain(
+    subscriber,
+    recorder: StageRecorder,
+    stop: threading.Event,
+    done: Callable[[], bool] = lambda: False,
+    idle_s: float = 0.002,
+) -> None:
     """Move samples from ``subscriber`` (a FIFO-channel subscriber) into ``recorder`` until ``stop``
     is set or ``done()``; then drain what is queued and flush."""
     while not (stop.is_set() or done()):
@@ -125,12 +132,18 @@ def drain(subscriber, recorder: StageRecorder, stop: threading.Event,
             time.sleep(idle_s)
             continue
         attachment = sample.attachment
-        recorder.ingest(str(sample.key_expr), sample.payload.to_bytes(),
-                        None if attachment is None else attachment.to_bytes())
+        recorder.ingest(
+            str(sample.key_expr),
+            sample.payload.to_bytes(),
+            None if attachment is None else attachment.to_bytes(),
+        )
     while (sample := subscriber.try_recv()) is not None:
         attachment = sample.attachment
-        recorder.ingest(str(sample.key_expr), sample.payload.to_bytes(),
-                        None if attachment is None else attachment.to_bytes())
+        recorder.ingest(
+            str(sample.key_expr),
+            sample.payload.to_bytes(),
+            None if attachment is None else attachment.to_bytes(),
+        )
     recorder.flush()
 
 
@@ -138,7 +151,10 @@ def start_grpc_server(port: int, timeout_s: float = 30.0) -> subprocess.Popen:
     """``rerun --serve-grpc`` bound to 127.0.0.1:``port`` (analytics off); returns once it listens."""
     proc = subprocess.Popen(
         [str(rerun_cli()), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
-        env=cli_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        env=cli_env(),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
     )
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -188,8 +204,12 @@ def record(
             try:
                 if on_ready is not None:
                     on_ready(url)
-                drain(sub, recorder, stop,
-                      done=lambda: experiments is not None and recorder.stats.records >= experiments)
+                drain(
+                    sub,
+                    recorder,
+                    stop,
+                    done=lambda: experiments is not None and recorder.stats.records >= experiments,
+                )
             finally:
                 sub.undeclare()
         rec.flush()

@@ -82,8 +82,13 @@ def markdown(summary: DesignSummary, measured: dict | None, figure_names: list[s
         for name, row in measured.items():
             label = "without (before)" if name == "without" else "optimized (after)"
             lines.append(_row(label, row["rms"], row["fro_pct"], axes))
-    lines += ["", "## MIMO stability certificates", "",
-              "| filters | verdict | winding | min abs det | at (Hz) | reason |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## MIMO stability certificates",
+        "",
+        "| filters | verdict | winding | min abs det | at (Hz) | reason |",
+        "|---|---|---|---|---|---|",
+    ]
     for name in ("initial", "optimized"):
         c = summary.stability.get(name, {})
         md = c.get("min_distance")
@@ -93,11 +98,19 @@ def markdown(summary: DesignSummary, measured: dict | None, figure_names: list[s
             f"| {name} | {c.get('verdict', '-')} | {c.get('winding_number', '-')} | "
             f"{'-' if md is None else f'{md:.3g}'} | {'-' if hz is None else f'{hz:.4g}'} | {reason} |"
         )
-    lines += ["", "## Filters", "", "| filters | axis | f (Hz) | zeta | rho1 | rho2 |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Filters",
+        "",
+        "| filters | axis | f (Hz) | zeta | rho1 | rho2 |",
+        "|---|---|---|---|---|---|",
+    ]
     for name in ("initial", "optimized"):
         for axis, res in summary.banks[name].filters.items():
             for r in res:
-                lines.append(f"| {name} | {axis} | {r.f_hz:.4g} | {r.zeta:.3g} | {r.rho1:.6g} | {r.rho2:.6g} |")
+                lines.append(
+                    f"| {name} | {axis} | {r.f_hz:.4g} | {r.zeta:.3g} | {r.rho1:.6g} | {r.rho2:.6g} |"
+                )
     if figure_names:
         lines += ["", "## Figures", ""] + [f"![{n}]({n})" for n in figure_names]
     return "\n".join(lines) + "\n"
@@ -115,7 +128,9 @@ def write_report(out_dir: Path | str, inputs: ReportInputs) -> dict[str, Path]:
         raise ValueError("--after needs --spectra (the scan without filters it is compared with)")
     for name, s in (("spectra", before), ("after", after)):
         if s is not None and s.outputs != summary.axes:
-            raise ValueError(f"{s.source}: {name} outputs {s.outputs} differ from the design's axes {summary.axes}")
+            raise ValueError(
+                f"{s.source}: {name} outputs {s.outputs} differ from the design's axes {summary.axes}"
+            )
     out.mkdir(parents=True, exist_ok=True)
     chosen = resonance_frequencies(summary.banks["optimized"])
     designed = list(summary.banks["optimized"].axes)
@@ -147,23 +162,42 @@ def write_report(out_dir: Path | str, inputs: ReportInputs) -> dict[str, Path]:
         predicted = {}
         if frd is not None:
             inv = inverse_disturbance(frd, before)
-            items += archetypes.inverse_disturbance_items("before", before.freq_hz, inv, before.outputs, chosen)
-            figs.insert(0, figures.inverse_disturbance_figure(
-                out / "fig08_inverse_disturbance.png", before.freq_hz, inv, before.outputs, chosen))
-            predicted = {k: spectra_curves(predicted_spectra(frd, before, summary.banks[k]))
-                         for k in ("initial", "optimized")}
+            items += archetypes.inverse_disturbance_items(
+                "before", before.freq_hz, inv, before.outputs, chosen
+            )
+            figs.insert(
+                0,
+                figures.inverse_disturbance_figure(
+                    out / "fig08_inverse_disturbance.png", before.freq_hz, inv, before.outputs, chosen
+                ),
+            )
+            predicted = {
+                k: spectra_curves(predicted_spectra(frd, before, summary.banks[k]))
+                for k in ("initial", "optimized")
+            }
         worst = int(np.argmax(np.sum(np.abs(before.spectra) ** 2, axis=(0, 1))))
         t, e_before = time_series(before)
         e_after = time_series(after)[1][:, :, worst] if after is not None else None
-        figs.append(figures.time_figure(out / "fig12_time_errors.png", t, e_before[:, :, worst], e_after,
-                                        before.outputs, before.regions[worst]))
+        figs.append(
+            figures.time_figure(
+                out / "fig12_time_errors.png",
+                t,
+                e_before[:, :, worst],
+                e_after,
+                before.outputs,
+                before.regions[worst],
+            )
+        )
         figs.append(figures.cas_figure(out / "fig13_cas.png", b, a, predicted, chosen))
     text = markdown(summary, measured, [p.name for p in figs])
     items.append(archetypes.table_item(text))
     bp = blueprint(
         frd=(frd.outputs, frd.inputs) if frd is not None else None,
-        spectra_labels=labels, spectra_axes=summary.axes, inverse_disturbance=frd is not None and before is not None,
-        design_axes=designed, design_curves=curves is not None,
+        spectra_labels=labels,
+        spectra_axes=summary.axes,
+        inverse_disturbance=frd is not None and before is not None,
+        design_axes=designed,
+        design_curves=curves is not None,
     )
     written["rrd"] = write_rrd(out / "report.rrd", items, bp)
     md = out / "report.md"

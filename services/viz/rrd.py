@@ -34,7 +34,9 @@ def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
     return rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
 
 
-def write_rrd(path: Path | str, items: Iterable[Item], blueprint=None, recording_id: str | None = None) -> Path:
+def write_rrd(
+    path: Path | str, items: Iterable[Item], blueprint=None, recording_id: str | None = None
+) -> Path:
     """Write ``items`` (and the ``blueprint``) to ``path`` as one recording; returns the path.
 
     Written to a temporary name in the same directory first and renamed when complete."""
@@ -55,6 +57,10 @@ def verify(path: Path | str, timeout_s: float = 120.0) -> tuple[bool, str]:
     """``rerun rrd verify PATH``: (passed, its output)."""
     proc = subprocess.run(
         [str(rerun_cli()), "rrd", "verify", str(path)],
-        capture_output=True, text=True, timeout=timeout_s, env=cli_env(), stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        env=cli_env(),
+        stdin=subprocess.DEVNULL,
     )
     return proc.returncode == 0, (proc.stdout + proc.stderr).strip()
