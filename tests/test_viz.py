@@ -319,6 +319,10 @@ def test_bad_report_and_record_input_is_refused(tmp_path, capsys, example):
     os.symlink(tmp_path / "elsewhere", tmp_path / "link")
     assert main(["report", "--design", str(tmp_path / "bad.json"), "--out", str(tmp_path / "link")]) == 2
     assert "is a symbolic link" in capsys.readouterr().err
+    (tmp_path / "old.rrd").write_bytes(b"kept")
+    assert main(["viz", "record", "--stage", "s1", "--out", str(tmp_path / "old.rrd")]) == 2
+    assert "exists; a recording is never overwritten" in capsys.readouterr().err
+    assert (tmp_path / "old.rrd").read_bytes() == b"kept"
     assert main(["viz", "record", "--stage", "s1", "--out", str(tmp_path / "run.txt")]) == 2
     assert "a recording is written as .rrd" in capsys.readouterr().err
     assert main(["viz", "record", "--stage", "a/b", "--out", str(tmp_path / "run.rrd")]) == 2
@@ -330,3 +334,18 @@ def test_rerun_analytics_are_off_for_this_process_and_the_cli():
     assert "FORCE_RERUN_ANALYTICS" not in os.environ and os.environ["CI"]
     env = cli_env()
     assert env["CI"] and env["TELEMETRY_ENABLED"] == "false" and "FORCE_RERUN_ANALYTICS" not in env
+
+
+def test_report_replaces_planted_symlinks_instead_of_following_them(tmp_path, report):
+    _, res, _ = report
+    (tmp_path / "r.json").write_text(json.dumps(res))
+    out = tmp_path / "rep"
+    out.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    for name in ("report.md", "report.rrd"):
+        os.symlink(victim, out / name)
+    assert main(["report", "--design", str(tmp_path / "r.json"), "--out", str(out)]) == 0
+    assert victim.read_text() == "precious"
+    assert not (out / "report.md").is_symlink() and "Table I" in (out / "report.md").read_text()
+    assert sorted(p.name for p in out.iterdir()) == ["report.md", "report.rrd"]  # no temporary left

@@ -131,8 +131,8 @@ def run_record(
     cmd = "viz record"
     if out.suffix != ".rrd":
         return _error(cmd, f"--out {out}: a recording is written as .rrd", 2)
-    if out.is_symlink():
-        return _error(cmd, f"--out {out}: is a symbolic link; refusing to write through it", 2)
+    if out.is_symlink() or out.exists():
+        return _error(cmd, f"--out {out}: exists; a recording is never overwritten", 2)
     problem = unwritable_reason(out)
     if problem:
         return _error(cmd, f"--out {out}: {problem}", 2)

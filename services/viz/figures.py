@@ -10,6 +10,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from stagehil.viz.analysis import DesignCurves, SpectraCurves
+from stagehil.viz.rrd import replacing
 from stagehil.viz.style import mpl
 
 SETTING_LABEL = {"without": "w/o", "initial": "ini", "optimized": "opt"}
@@ -26,7 +27,8 @@ def _figure(n: int, width: float = 6.0, height: float = 2.4, cols: int = 1) -> t
 
 def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, format="png")
+    with replacing(path) as tmp:
+        fig.savefig(tmp, format="png")
     return path
 
 

@@ -7,7 +7,6 @@ measured, CAS, inverse disturbance spectrum) and after (the scan with the filter
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +27,7 @@ from stagehil.viz.analysis import (
     time_series,
 )
 from stagehil.viz.blueprint import blueprint
-from stagehil.viz.rrd import write_rrd
+from stagehil.viz.rrd import replacing, write_rrd
 
 UNIT = 1e9  # m -> nm, rad -> nrad
 
@@ -201,9 +200,8 @@ def write_report(out_dir: Path | str, inputs: ReportInputs) -> dict[str, Path]:
     )
     written["rrd"] = write_rrd(out / "report.rrd", items, bp)
     md = out / "report.md"
-    tmp = md.with_name(".report.md.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, md)
+    with replacing(md) as tmp:
+        tmp.write_text(text)
     written["md"] = md
     for p in figs:
         written[p.stem] = p

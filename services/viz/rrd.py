@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
-from collections.abc import Iterable
+import tempfile
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import rerun as rr
@@ -34,22 +36,36 @@ def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
     return rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
 
 
+@contextlib.contextmanager
+def replacing(path: Path | str) -> Iterator[Path]:
+    """A fresh temporary file beside ``path`` (created exclusively, so never a planted symlink) that
+    replaces ``path`` when the block succeeds (a symlink at ``path`` is replaced, not followed) and
+    is removed when it fails."""
+    path = Path(path)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def write_rrd(
     path: Path | str, items: Iterable[Item], blueprint=None, recording_id: str | None = None
 ) -> Path:
-    """Write ``items`` (and the ``blueprint``) to ``path`` as one recording; returns the path.
-
-    Written to a temporary name in the same directory first and renamed when complete."""
+    """Write ``items`` (and the ``blueprint``) to ``path`` as one recording; returns the path
+    (written to a temporary file first, see :func:`replacing`)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    rec = new_recording(recording_id)
-    try:
-        rec.save(tmp, default_blueprint=blueprint)
-        send(rec, items)
-        rec.flush()
-    finally:
-        rec.disconnect()
-    os.replace(tmp, path)
+    with replacing(path) as tmp:
+        rec = new_recording(recording_id)
+        try:
+            rec.save(tmp, default_blueprint=blueprint)
+            send(rec, items)
+            rec.flush()
+        finally:
+            rec.disconnect()
     return path
 
 
