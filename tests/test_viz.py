@@ -349,3 +349,52 @@ def test_report_replaces_planted_symlinks_instead_of_following_them(tmp_path, re
     assert victim.read_text() == "precious"
     assert not (out / "report.md").is_symlink() and "Table I" in (out / "report.md").read_text()
     assert sorted(p.name for p in out.iterdir()) == ["report.md", "report.rrd"]  # no temporary left
+
+
+def test_report_overlays_the_exact_stage_open_loop(tmp_path):
+    from stagehil.frd import FRD
+    from stagehil.stage.controller import design_controller
+    from stagehil.stage.model import load_stage_params, sampled_open_loop
+
+    params = load_stage_params()
+    f = np.logspace(0, 3, 60)
+    G6 = sampled_open_loop(params, f, 5000.0, design_controller(params, 5000.0))
+    idx = [AXES.index("x"), AXES.index("z")]
+    measured = G6[:, idx][:, :, idx] * 1.05  # a "measurement" 5 % off the truth
+    FRD(f, measured, ("x", "z"), ("x", "z")).save(tmp_path / "frd.npz")
+    empty = {"format": "stagehil.filterbank/1", "axes": {}}
+    metrics = {"fro_integral": 1.0, "fro_max": 1.0, "rms": {"x": 1e-9, "z": 2e-9}}
+    result = {
+        "format": "stagehil.design/1",
+        "status": "converged",
+        "message": "",
+        "axes": ["x", "z"],
+        "objective": "frobenius",
+        "filters": {"initial": empty, "optimized": empty},
+        "metrics": {k: metrics for k in ("without", "initial", "optimized")},
+        "iterations": [{"k": 0, "gamma": 1.0}],
+        "stability": {},
+    }
+    (tmp_path / "r.json").write_text(json.dumps(result))
+    args = [
+        "report",
+        "--design",
+        str(tmp_path / "r.json"),
+        "--frd",
+        str(tmp_path / "frd.npz"),
+        "--stage-rate",
+        "5000",
+        "--out",
+        str(tmp_path / "rep"),
+    ]
+    assert main(args) == 0
+    ents = read_rrd(tmp_path / "rep" / "report.rrd")
+    for i, y in enumerate(("x", "z")):
+        for j, u in enumerate(("x", "z")):
+            _, exact = ents[f"/frd/{y}/{u}/exact_magnitude_db"].scalars(paths.LOG_FREQUENCY)
+            _, mag = ents[f"/frd/{y}/{u}/magnitude_db"].scalars(paths.LOG_FREQUENCY)
+            np.testing.assert_allclose(
+                exact, 20 * np.log10(np.abs(G6[:, idx[i], idx[j]])), rtol=1e-9, atol=1e-9
+            )
+            np.testing.assert_allclose(mag - exact, 20 * np.log10(1.05), rtol=1e-9)
+    assert main([*args[:-1], str(tmp_path / "rep2"), "--stage-rate", "-1"]) == 2

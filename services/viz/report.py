@@ -143,8 +143,9 @@ def write_report(out_dir: Path | str, inputs: ReportInputs) -> dict[str, Path]:
         items += archetypes.sensitivity_items(curves, designed)
         items += archetypes.nyquist_items(curves, summary.stability)
         items += archetypes.loci_items(curves)
-        figs.append(figures.sensitivity_figure(out / "fig09_sensitivity.png", curves, designed, chosen))
-        figs.append(figures.nyquist_figure(out / "fig10_nyquist.png", curves, designed))
+        if designed:  # a design without filtered axes has no SISO curves to compare
+            figs.append(figures.sensitivity_figure(out / "fig09_sensitivity.png", curves, designed, chosen))
+            figs.append(figures.nyquist_figure(out / "fig10_nyquist.png", curves, designed))
         figs.append(figures.loci_figure(out / "fig11_eigenvalue_loci.png", curves, summary.stability))
     measured = None
     labels = []
