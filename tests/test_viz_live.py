@@ -86,7 +86,7 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
                 "--out",
                 str(out),
                 "--experiments",
-                "1",
+                "2",
                 "--serve",
                 "--serve-port",
                 str(serve_port),
@@ -101,32 +101,47 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
             assert reply["ok"], reply
             record = collector.wait_record("e14", 120)
             assert record["state"] == "done"
+            reply = query(session, bus.stage_cmd_key("v14", "scan"), {"experiment": "scan14"})
+            assert reply["ok"], reply
+            assert collector.wait_record("scan14", 240)["state"] == "done"
             assert rec_proc.wait(60) == 0, log.read_text()
             batches = collector.of("e14")
+            scan = np.concatenate([b.data for b in collector.of("scan14")])
+            n_batches = len(batches) + len(collector.of("scan14"))
             collector.close()
         finally:
             session.close()
     finally:
         stop_all(procs)
-    data = np.concatenate([b.data for b in batches])
-    assert data.shape[0] == record["samples"] == 5000
+    data = np.concatenate([np.concatenate([b.data for b in batches]), scan])
+    n_exc = sum(b.data.shape[0] for b in batches)
+    assert n_exc == record["samples"] == 5000
     assert (
-        f"recorded {data.shape[0]} samples in {len(batches)} batches, 1 experiment(s) e14; 0 batch(es) lost"
-        in (log.read_text())
+        f"recorded {data.shape[0]} samples in {n_batches} batches, 2 experiment(s) e14, scan14; "
+        "0 batch(es) lost" in log.read_text()
     )
     ents = read_rrd(out)
     t_ns = np.round(data[:, 0] * 1e9).astype(np.int64)
+    assert np.all(np.diff(t_ns) > 0)  # one stage clock across experiments
     for group in bus.SIGNAL_GROUPS:
         for axis in AXES:
             idx, values = ents[f"/stage/v14/{group}/{axis}"].scalars("stage_time")
             assert idx.size == data.shape[0]
             np.testing.assert_array_equal(idx, t_ns)
             np.testing.assert_array_equal(values, data[:, bus.COLUMNS.index(f"{group}.{axis}")])
-    _, phase = ents["/stage/v14/phase"].scalars("stage_time")
-    assert set(phase) == {bus.PHASES.index("excite")}
-    assert ents["/stage/v14/state/phase"].data["StateChange:state"] == [["excite"]]
-    assert ents["/stage/v14/experiments"].data["TextLog:text"] == [
-        [f"e14: done, 5000 samples, {len(batches)} batches"]
+    for name in ("region", "phase"):
+        _, values = ents[f"/stage/v14/{name}"].scalars("stage_time")
+        column = data[:, bus.COLUMNS.index(name)]
+        np.testing.assert_array_equal(values, column)
+        change = np.flatnonzero(np.diff(np.concatenate([[-1], column])))
+        states = ents[f"/stage/v14/state/{name}"]
+        np.testing.assert_array_equal(np.sort(states.index["stage_time"]), t_ns[change])
+    regions = [s[0] for s in ents["/stage/v14/state/region"].data["StateChange:state"]]
+    assert {f"r{k}" for k in range(1, 9)} <= set(regions)
+    phases = [s[0] for s in ents["/stage/v14/state/phase"].data["StateChange:state"]]
+    assert phases[0] == "excite" and "constant" in phases
+    assert ents["/stage/v14/experiments"].data["TextLog:text"][0] == [
+        f"e14: done, 5000 samples, {len(batches)} batches"
     ]
     assert blueprint_count(out) == 1
     ok, text = verify(out)
