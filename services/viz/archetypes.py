@@ -7,6 +7,7 @@ paths of :mod:`stagehil.viz.paths`; :func:`send` hands them to a recording strea
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -189,7 +190,7 @@ def frd_items(frd: FRD, std: np.ndarray | None = None, exact: np.ndarray | None 
     exact_phase = None if exact is None else np.degrees(np.unwrap(np.angle(exact), axis=0))
     for i, y in enumerate(frd.outputs):
         for j, u in enumerate(frd.inputs):
-            p = lambda q, y=y, u=u: paths.frd_element(y, u, q)  # noqa: E731
+            p = functools.partial(paths.frd_element, y, u)
             items += [
                 _line(p("magnitude_db"), f"|G| {y}/{u}", COLORS["measured"]),
                 _on_frequency(p("magnitude_db"), f, db(G[:, i, j])),

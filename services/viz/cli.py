@@ -8,8 +8,13 @@ import sys
 import threading
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from stagehil.datafile import DataError, unwritable_reason
+
+if TYPE_CHECKING:
+    import zenoh
 
 
 def _error(command: str, message: object, code: int) -> int:
@@ -118,7 +123,7 @@ def run_report(
 def run_record(
     stage: str,
     out: Path,
-    zenoh_config,
+    zenoh_config: zenoh.Config,
     serve_port: int | None,
     experiments: int | None,
     stop: threading.Event,
@@ -141,9 +146,15 @@ def run_record(
     if experiments is not None and experiments < 1:
         return _error(cmd, f"--experiments must be >= 1, got {experiments}", 2)
 
-    def ready(url: str | None) -> None:
+    def ready(url: str | None, alive: bool) -> None:
         where = f"; viewer: rerun --connect {url}" if url else ""
         print(f"recording stage {stage} -> {out}{where}", flush=True)
+        if not alive:
+            print(
+                f"stagehil {cmd}: warning: stage {stage} is not visible on the bus yet; waiting for it",
+                file=sys.stderr,
+                flush=True,
+            )
 
     try:
         stats = record(

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import zenoh
 from stagehil import bus
 from stagehil.viz.archetypes import experiment_columns, send, stage_columns, stage_styles
 from stagehil.viz.blueprint import blueprint
@@ -116,7 +117,7 @@ class StageRecorder:
 
 
 def drain(
-    subscriber,
+    subscriber: zenoh.Subscriber,
     recorder: StageRecorder,
     stop: threading.Event,
     done: Callable[[], bool] = lambda: False,
@@ -178,19 +179,18 @@ def grpc_url(port: int) -> str:
 def record(
     stage: str,
     out: Path,
-    zenoh_config,
+    zenoh_config: zenoh.Config,
     stop: threading.Event,
     *,
     serve_port: int | None = None,
     experiments: int | None = None,
     flush_rows: int = 5000,
-    on_ready: Callable[[str | None], None] | None = None,
+    on_ready: Callable[[str | None, bool], None] | None = None,
 ) -> RecorderStats:
     """Record stage ``stage`` into ``out`` until ``stop`` is set (or ``experiments`` end records
     arrived). ``serve_port``: also stream to a rerun gRPC server on 127.0.0.1 (started here, stopped
-    at the end). ``on_ready(url)`` is called once subscribed (url of the server or None)."""
-    import zenoh
-
+    at the end). ``on_ready(url, alive)`` is called once subscribed (``url`` of the server or None;
+    ``alive``: whether the stage's liveliness token is visible then)."""
     server = start_grpc_server(serve_port) if serve_port is not None else None
     url = grpc_url(serve_port) if serve_port is not None else None
     rec = new_recording()
@@ -203,7 +203,8 @@ def record(
             sub = session.declare_subscriber(f"{bus.stage_key(stage)}/*", zenoh.handlers.FifoChannel(4096))
             try:
                 if on_ready is not None:
-                    on_ready(url)
+                    replies = session.liveliness().get(bus.stage_key(stage), timeout=2.0)
+                    on_ready(url, any(r.ok is not None for r in replies))
                 drain(
                     sub,
                     recorder,
