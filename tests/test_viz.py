@@ -398,3 +398,22 @@ def test_report_overlays_the_exact_stage_open_loop(tmp_path):
             )
             np.testing.assert_allclose(mag - exact, 20 * np.log10(1.05), rtol=1e-9)
     assert main([*args[:-1], str(tmp_path / "rep2"), "--stage-rate", "-1"]) == 2
+
+
+def test_time_series_rebuilds_a_scan_window_from_its_spectra():
+    from stagehil.measure.spectra import design_grid, window_spectrum
+    from stagehil.spectra import Spectra
+    from stagehil.viz.analysis import time_series
+
+    rate, T = 5000.0, 0.5
+    t = np.arange(round(rate * T)) / rate
+    x = 3e-7 * np.sin(2 * np.pi * 8.0 * t + 0.3) + 1e-7 * np.cos(2 * np.pi * 12.5 * t)  # in band
+    f = design_grid()
+    E = window_spectrum(x, rate, f)
+    spectra = Spectra(f, E[:, None, None].copy(), ("x",), ("r1",))
+    tt, e = time_series(spectra, window_s=T, samples=t.size)
+    np.testing.assert_allclose(tt, t, atol=1e-12)
+    r = e[:, 0, 0]
+    assert (r @ x) / (x @ x) == pytest.approx(1.0, abs=0.02)  # the scale of the line amplitudes
+    # what is left: the window's leakage outside 1-20 Hz (Gibbs ripple at the window's ends)
+    assert np.sqrt(np.mean((r - x) ** 2)) < 0.08 * np.sqrt(np.mean(x**2))

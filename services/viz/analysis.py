@@ -209,11 +209,19 @@ def measured_table(before: Spectra, after: Spectra | None, method: str = "rms") 
 
 
 def time_series(
-    spectra: Spectra, duration_s: float = 0.5, samples: int = 2000
+    spectra: Spectra, window_s: float = 0.5, samples: int = 1000
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(t, e)``: the in-band error rebuilt from the line spectra, ``e(t) = sum_k Re(E_k e^{j 2 pi f_k t})``
-    for every output and region, (samples,) and (samples, n_y, n_e)."""
-    t = np.linspace(0.0, duration_s, samples, endpoint=False)
-    phase = np.exp(2j * np.pi * np.outer(t, spectra.freq_hz))  # (n_t, n_f)
+    """``(t, e)``: the in-band error of each ``window_s``-second scan window rebuilt from its line
+    spectra, (samples,) s and (samples, n_y, n_e).
+
+    The spectra are line amplitudes ``E_k = (2/N) X(f_k) sqrt(w_k T)`` of a window of ``T = window_s``
+    (``stagehil.measure.spectra``; ``w_k`` the line's cell width), so the inverse DTFT restricted to
+    the band, as a Riemann sum, is ``e(t) = sum_k Re(E_k e^{j 2 pi f_k t}) sqrt(w_k T)`` on
+    ``[0, T)`` (on the DFT bins, ``w_k T = 1``: the plain sum of the lines)."""
+    from stagehil.measure.spectra import cell_widths
+
+    t = np.linspace(0.0, window_s, samples, endpoint=False)
+    weight = np.sqrt(cell_widths(spectra.freq_hz, np.inf, window_s) * window_s)
+    phase = np.exp(2j * np.pi * np.outer(t, spectra.freq_hz)) * weight[None, :]  # (n_t, n_f)
     e = np.einsum("tk,kie->tie", phase, spectra.spectra).real
     return t, e

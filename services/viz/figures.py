@@ -185,7 +185,7 @@ def time_figure(
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7, loc="upper right")
     axs[-1].set_xlabel("time (s)")
-    fig.suptitle(f"in-band error of region {region} (rebuilt from the spectra)")
+    fig.suptitle(f"in-band error of region {region}, one scan window rebuilt from its spectra")
     return _save(fig, path)
 
 
