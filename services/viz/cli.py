@@ -72,6 +72,7 @@ def run_report(
     from stagehil.design.config import ConfigError, DesignConfig, load_config
     from stagehil.frd import FRD
     from stagehil.spectra import Spectra
+    from stagehil.viz.analysis import design_summary
     from stagehil.viz.report import ReportInputs, write_report
 
     cmd = "report"
@@ -89,6 +90,10 @@ def run_report(
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         return _error(cmd, f"--design {design}: not JSON ({exc})", 2)
     try:
+        design_summary(result)
+    except ValueError as exc:
+        return _error(cmd, f"--design {design}: {exc}", 2)
+    try:
         if config_path is not None:
             config = load_config(config_path)
             v_s, v_u, scaling = config.v_s, config.v_u, config.scaling
@@ -105,11 +110,14 @@ def run_report(
         spectra = Spectra.load(spectra_path) if spectra_path is not None else None
         after = Spectra.load(after_path) if after_path is not None else None
         inputs = ReportInputs(result, frd, spectra, after, std, exact, v_s, v_u, scaling)
-        written = write_report(out, inputs)
-    except (DataError, ConfigError) as exc:
+    except (DataError, ConfigError, ValueError) as exc:  # the messages name the file
         return _error(cmd, exc, 2)
-    except ValueError as exc:
-        return _error(cmd, f"--design {design}: {exc}", 2)
+    except OSError as exc:
+        return _error(cmd, f"{exc.filename or ''}: {exc.strerror or exc}", 2)
+    try:
+        written = write_report(out, inputs)
+    except ValueError as exc:  # inputs that do not fit together (axes, grids); the message names them
+        return _error(cmd, exc, 2)
     except OSError as exc:
         return _error(cmd, f"--out {out}: {exc}", 1)
     if config_path is None and frd is not None:
