@@ -23,6 +23,13 @@ class Entity:
         """Temporal rows."""
         return len(next(iter(self.data.values()))) if self.data else 0
 
+    def vectors(self, timeline: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(index, values (rows, k))`` of a Scalars entity with ``k`` values per row, sorted."""
+        idx = np.asarray(self.index[timeline], dtype=np.int64)
+        values = np.array(self.data["Scalars:scalars"], dtype=float)
+        order = np.argsort(idx, kind="stable")
+        return idx[order], values[order]
+
     def scalars(self, timeline: str) -> tuple[np.ndarray, np.ndarray]:
         """``(index, values)`` of a Scalars entity, sorted by the timeline."""
         idx = np.asarray(self.index[timeline], dtype=np.int64)

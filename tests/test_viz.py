@@ -60,7 +60,7 @@ def test_stage_recording_holds_every_sample_per_axis_and_marks_each_transition_o
     assert recorder.stats.undecodable == 1 and recorder.stats.records == 1
     kept = np.concatenate([data[:700], data[800:]])
     ents = read_rrd(out)
-    expected = {paths.stage_signal("s1", g, a) for g in bus.SIGNAL_GROUPS for a in AXES}
+    expected = {f"/stage/s1/{g}" for g in bus.SIGNAL_GROUPS}
     expected |= {
         "/stage/s1/region",
         "/stage/s1/phase",
@@ -71,12 +71,13 @@ def test_stage_recording_holds_every_sample_per_axis_and_marks_each_transition_o
     assert set(ents) == expected
     t_ns = np.round(kept[:, 0] * 1e9).astype(np.int64)
     for group in bus.SIGNAL_GROUPS:
-        for axis in AXES:
-            ent = ents[paths.stage_signal("s1", group, axis)]
-            idx, values = ent.scalars(paths.STAGE_TIME)
-            np.testing.assert_array_equal(idx, t_ns)
-            np.testing.assert_array_equal(values, kept[:, bus.COLUMNS.index(f"{group}.{axis}")])
-            assert ent.static["SeriesLines:names"] == [[f"{group} {axis}"]]
+        ent = ents[f"/stage/s1/{group}"]
+        idx, values = ent.vectors(paths.STAGE_TIME)
+        np.testing.assert_array_equal(idx, t_ns)
+        start = bus.COLUMNS.index(f"{group}.x")
+        np.testing.assert_array_equal(values, kept[:, start : start + 6])
+        assert [f"{group}.{a}" for a in AXES] == list(bus.COLUMNS[start : start + 6])
+        assert ent.static["SeriesLines:names"] == [[f"{group} {a}" for a in AXES]]
     for name in ("region", "phase"):
         column = np.round(kept[:, bus.COLUMNS.index(name)]).astype(int)
         change = np.flatnonzero(np.diff(np.concatenate([[-1], column])))  # independent: every change

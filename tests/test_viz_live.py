@@ -124,11 +124,11 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
     t_ns = np.round(data[:, 0] * 1e9).astype(np.int64)
     assert np.all(np.diff(t_ns) > 0)  # one stage clock across experiments
     for group in bus.SIGNAL_GROUPS:
-        for axis in AXES:
-            idx, values = ents[f"/stage/v14/{group}/{axis}"].scalars("stage_time")
-            assert idx.size == data.shape[0]
-            np.testing.assert_array_equal(idx, t_ns)
-            np.testing.assert_array_equal(values, data[:, bus.COLUMNS.index(f"{group}.{axis}")])
+        idx, values = ents[f"/stage/v14/{group}"].vectors("stage_time")
+        assert values.shape == (data.shape[0], len(AXES))
+        np.testing.assert_array_equal(idx, t_ns)
+        for k, axis in enumerate(AXES):
+            np.testing.assert_array_equal(values[:, k], data[:, bus.COLUMNS.index(f"{group}.{axis}")])
     for name in ("region", "phase"):
         _, values = ents[f"/stage/v14/{name}"].scalars("stage_time")
         column = data[:, bus.COLUMNS.index(name)]

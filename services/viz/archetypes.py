@@ -84,13 +84,19 @@ def db(x: np.ndarray) -> np.ndarray:
 
 
 def stage_styles(stage: str) -> list[Static]:
-    """Series names and colours of a stage's signals (static)."""
+    """Series names and colours of a stage's signals (static): one series per axis in each group."""
     out = []
     for group in GROUPS:
-        for axis in AXES:
-            out.append(
-                _line(paths.stage_signal(stage, group, axis), f"{group} {axis}", AXIS_COLORS[axis], 1.0)
+        out.append(
+            Static(
+                paths.stage_signal(stage, group),
+                rr.SeriesLines(
+                    names=[f"{group} {axis}" for axis in AXES],
+                    colors=[AXIS_COLORS[axis] for axis in AXES],
+                    widths=[1.0] * len(AXES),
+                ),
             )
+        )
     for name in ("region", "phase"):
         out.append(_line(paths.stage_scalar(stage, name), name, COLORS["marker"], 1.0))
     return out
@@ -109,18 +115,13 @@ def stage_columns(
         return [], previous
     t = data[:, 0]
     items = []
-    for group in GROUPS:
+    n = data.shape[0]
+    lengths = np.full(n, len(AXES))
+    for group in GROUPS:  # one entity per group, one scalar per axis in each row (AXES order)
         start = bus.COLUMNS.index(f"{group}.{AXES[0]}")
-        for j, axis in enumerate(AXES):
-            items.append(
-                _scalars(
-                    paths.stage_signal(stage, group, axis),
-                    paths.STAGE_TIME,
-                    "duration",
-                    t,
-                    data[:, start + j],
-                )
-            )
+        block = np.ascontiguousarray(data[:, start : start + len(AXES)]).ravel()
+        columns = rr.Scalars.columns(scalars=block).partition(lengths)
+        items.append(Columns(paths.stage_signal(stage, group), paths.STAGE_TIME, "duration", t, columns))
     region = np.round(data[:, bus.COLUMNS.index("region")]).astype(int)
     phase = np.round(data[:, bus.COLUMNS.index("phase")]).astype(int)
     items.append(_scalars(paths.stage_scalar(stage, "region"), paths.STAGE_TIME, "duration", t, region))

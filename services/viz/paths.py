@@ -11,8 +11,10 @@ Entities (``<id>`` a stage id, ``<axis>`` an axis name, ``<y>/<u>`` an FRD eleme
 spectra set such as ``before`` or ``after``, ``<setting>`` one of ``without``, ``initial``,
 ``optimized``):
 
-- ``/stage/<id>/<group>/<axis>``  Scalars on ``stage_time``, ``<group>`` in ``error``, ``reference``,
-  ``plant_input``, ``excitation`` (signal units: m or rad)
+- ``/stage/<id>/<group>``  Scalars on ``stage_time`` with one value per axis in each row (six
+  series named ``<group> <axis>``, axes in ``stagehil.axes.AXES`` order), ``<group>`` in ``error``,
+  ``reference``, ``plant_input``, ``excitation`` (signal units: m or rad); one entity per group
+  rather than per axis halves the file and the recorder's CPU time (one time column per group)
 - ``/stage/<id>/region``, ``/stage/<id>/phase``  Scalars (0 = none / 1..8; index into the phases)
 - ``/stage/<id>/state/region``, ``/stage/<id>/state/phase``  StateChange at each transition
   (``r3``, ``constant``, ...)
@@ -50,8 +52,9 @@ def _part(name: str) -> str:
     return name
 
 
-def stage_signal(stage: str, group: str, axis: str) -> str:
-    return f"/stage/{_part(stage)}/{_part(group)}/{_part(axis)}"
+def stage_signal(stage: str, group: str) -> str:
+    """``/stage/<id>/<group>``: Scalars with one value per axis (``stagehil.axes.AXES`` order)."""
+    return f"/stage/{_part(stage)}/{_part(group)}"
 
 
 def stage_scalar(stage: str, name: str) -> str:

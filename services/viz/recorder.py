@@ -50,7 +50,7 @@ class StageRecorder:
     (wall time) before it is sent, for a live viewer."""
 
     def __init__(
-        self, rec: rr.RecordingStream, stage: str, flush_rows: int = 5000, flush_s: float = 0.25
+        self, rec: rr.RecordingStream, stage: str, flush_rows: int = 20000, flush_s: float = 0.25
     ) -> None:
         bus.stage_key(stage)  # validates the id
         self.rec = rec
@@ -184,7 +184,7 @@ def record(
     *,
     serve_port: int | None = None,
     experiments: int | None = None,
-    flush_rows: int = 5000,
+    flush_rows: int = 20000,
     on_ready: Callable[[str | None, bool], None] | None = None,
 ) -> RecorderStats:
     """Record stage ``stage`` into ``out`` until ``stop`` is set (or ``experiments`` end records
