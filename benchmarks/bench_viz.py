@@ -231,7 +231,8 @@ def main() -> None:
     print(
         f"free-running stage at {args.rate / 1e3:g} kHz, {args.scans} x 8-region scan, "
         f"median of {args.repeat} (best): {without:.2f}x ({best_without:.2f}x) real time without the "
-        f"recorder, {with_:.2f}x ({best_with:.2f}x) with it attached: {100 * (1 - with_ / without):.1f} % slower"
+        f"recorder, {with_:.2f}x ({best_with:.2f}x) with it attached: "
+        f"{100 * (1 - with_ / without):.1f} % slower"
     )
 
 
