@@ -60,3 +60,15 @@ def read_rrd(path: Path | str) -> dict[str, Entity]:
 
 def blueprint_count(path: Path | str) -> int:
     return len(RrdReader(path).blueprints())
+
+
+def blueprint_names(path: Path | str) -> set[str]:
+    """The display names of the containers and views of the file's blueprint."""
+    reader = RrdReader(path)
+    names: set[str] = set()
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        batch = chunk.to_record_batch()
+        for column in batch.schema.names:
+            if column.endswith(":display_name"):
+                names.update(v[0] for v in batch.column(column).to_pylist() if v)
+    return names

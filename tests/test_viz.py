@@ -9,7 +9,7 @@ import os
 import matplotlib.image
 import numpy as np
 import pytest
-from rrd_helpers import blueprint_count, read_rrd
+from rrd_helpers import blueprint_count, blueprint_names, read_rrd
 from stagehil import bus
 from stagehil.axes import AXES
 from stagehil.cli import main
@@ -134,6 +134,9 @@ def test_report_rrd_holds_the_frd_spectra_and_design_curves(designed, report):
     written, res, after = report
     ents = read_rrd(written["rrd"])
     assert blueprint_count(written["rrd"]) == 1
+    names = blueprint_names(written["rrd"])
+    assert {"FRD", "Spectra", "Design", "Table I", "det(I + T(F - I))", "eigenvalue loci of G F"} <= names
+    assert {"cas x before", "cas x after", "|S| theta_y (dB)", "gamma per iteration"} <= names  # side by side
     # FRD: magnitude and band per element against the source arrays
     idx_f = paths.log_frequency_index(frd.freq_hz)
     keep = np.concatenate([[True], np.diff(idx_f) != 0])

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from rrd_helpers import blueprint_count, read_rrd
+from rrd_helpers import blueprint_count, blueprint_names, read_rrd
 from stagehil import bus
 from stagehil.axes import AXES
 from stagehil.viz.rrd import verify
@@ -144,6 +144,7 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
         f"e14: done, 5000 samples, {len(batches)} batches"
     ]
     assert blueprint_count(out) == 1
+    assert {"Stage", "v14 error", "v14 region / phase", "v14 experiments"} <= blueprint_names(out)
     ok, text = verify(out)
     assert ok, text
     # nothing rerun-related was written to the (temporary) home: analytics are off
