@@ -421,3 +421,15 @@ def test_time_series_rebuilds_a_scan_window_from_its_spectra():
     assert (r @ x) / (x @ x) == pytest.approx(1.0, abs=0.02)  # the scale of the line amplitudes
     # what is left: the window's leakage outside 1-20 Hz (Gibbs ripple at the window's ends)
     assert np.sqrt(np.mean((r - x) ** 2)) < 0.08 * np.sqrt(np.mean(x**2))
+
+
+def test_grpc_server_refuses_a_taken_port():
+    import socket
+
+    from stagehil.viz.recorder import start_grpc_server
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        with pytest.raises(OSError, match=r"cannot serve on 127\.0\.0\.1:\d+"):
+            start_grpc_server(taken.getsockname()[1])

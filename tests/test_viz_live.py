@@ -117,7 +117,7 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
     n_exc = sum(b.data.shape[0] for b in batches)
     assert n_exc == record["samples"] == 5000
     assert (
-        f"recorded {data.shape[0]} samples in {n_batches} batches, 2 experiment(s) e14, scan14; "
+        f"recorded {data.shape[0]} samples in {n_batches} batches, 2 experiment(s) (e14, scan14); "
         "0 batch(es) lost" in log.read_text()
     )
     ents = read_rrd(out)

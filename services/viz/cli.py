@@ -171,11 +171,10 @@ def run_record(
         return _error(cmd, f"zenoh: {exc}", 1)
     except OSError as exc:
         return _error(cmd, exc, 1)
+    names = f" ({', '.join(stats.experiments)})" if stats.experiments else ""
     print(
-        f"recorded {stats.samples} samples in {stats.batches} batches, {stats.records} experiment(s) "
-        f"{', '.join(stats.experiments)}; {stats.lost_batches} batch(es) lost, "
-        f"{stats.undecodable} undecodable "
-        f"-> {out}",
+        f"recorded {stats.samples} samples in {stats.batches} batches, {stats.records} experiment(s){names}; "
+        f"{stats.lost_batches} batch(es) lost, {stats.undecodable} undecodable -> {out}",
         flush=True,
     )
     return 0

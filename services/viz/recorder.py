@@ -149,7 +149,14 @@ def drain(
 
 
 def start_grpc_server(port: int, timeout_s: float = 30.0) -> subprocess.Popen:
-    """``rerun --serve-grpc`` bound to 127.0.0.1:``port`` (analytics off); returns once it listens."""
+    """``rerun --serve-grpc`` bound to 127.0.0.1:``port`` (analytics off); returns once it listens.
+
+    Raises OSError if the port is taken or the server does not come up."""
+    with socket.socket() as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise OSError(f"cannot serve on 127.0.0.1:{port}: {exc.strerror or exc}") from None
     proc = subprocess.Popen(
         [str(rerun_cli()), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
         env=cli_env(),
@@ -164,9 +171,12 @@ def start_grpc_server(port: int, timeout_s: float = 30.0) -> subprocess.Popen:
             raise OSError(f"rerun gRPC server on 127.0.0.1:{port} exited ({proc.returncode}): {err[-500:]}")
         try:
             with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return proc
+                pass
         except OSError:
             time.sleep(0.1)
+            continue
+        if proc.poll() is None:
+            return proc
     proc.kill()
     proc.wait()
     raise OSError(f"rerun gRPC server did not listen on 127.0.0.1:{port} within {timeout_s} s")
@@ -213,7 +223,10 @@ def record(
                 )
             finally:
                 sub.undeclare()
-        rec.flush()
+        try:
+            rec.flush()
+        except RuntimeError as exc:  # e.g. the gRPC server went away; the file sink is flushed too
+            log.warning("flushing the recording: %s", exc)
     finally:
         rec.disconnect()
         if server is not None:
