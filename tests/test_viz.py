@@ -433,3 +433,18 @@ def test_grpc_server_refuses_a_taken_port():
         taken.listen()
         with pytest.raises(OSError, match=r"cannot serve on 127\.0\.0\.1:\d+"):
             start_grpc_server(taken.getsockname()[1])
+
+
+def test_report_refuses_inputs_that_do_not_fit_the_design(tmp_path, capsys, designed, report):
+    frd, spectra, _, _ = designed
+    _, res, _ = report
+    (tmp_path / "r.json").write_text(json.dumps(res))
+    frd.select(["x"]).save(tmp_path / "frd_x.npz")
+    spectra.save(tmp_path / "s.npz")
+    spectra.band((1.0, 10.0)).save(tmp_path / "short.npz")
+    base = ["report", "--design", str(tmp_path / "r.json"), "--out", str(tmp_path / "o")]
+    assert main([*base, "--frd", str(tmp_path / "frd_x.npz")]) == 2
+    assert "FRD axes ('x',) differ from the design's axes ('x', 'theta_y')" in capsys.readouterr().err
+    assert main([*base, "--spectra", str(tmp_path / "s.npz"), "--after", str(tmp_path / "short.npz")]) == 2
+    assert "must have the outputs and grid of" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # refused before anything is written

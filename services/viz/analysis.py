@@ -181,6 +181,19 @@ def predicted_spectra(frd: FRD, before: Spectra, bank: FilterBank | None) -> Spe
     )
 
 
+def check_comparable(before: Spectra, after: Spectra) -> None:
+    """Refuse (ValueError) ``after`` spectra whose outputs or grid differ from ``before``'s."""
+    same_grid = after.freq_hz.shape == before.freq_hz.shape and np.allclose(
+        after.freq_hz, before.freq_hz, rtol=1e-9, atol=0
+    )
+    if after.outputs != before.outputs or not same_grid:
+        raise ValueError(
+            f"{after.source}: the 'after' spectra must have the outputs and grid of {before.source} "
+            f"({len(after.freq_hz)} lines on {after.freq_hz[0]:g}-{after.freq_hz[-1]:g} Hz vs "
+            f"{len(before.freq_hz)} on {before.freq_hz[0]:g}-{before.freq_hz[-1]:g} Hz)"
+        )
+
+
 def measured_table(before: Spectra, after: Spectra | None, method: str = "rms") -> dict[str, dict]:
     """Measured Table I rows: ``{"without": {"rms": {axis: v}, "fro_pct": 100}, "optimized": ...}``.
 
@@ -195,12 +208,7 @@ def measured_table(before: Spectra, after: Spectra | None, method: str = "rms") 
         }
     }
     if after is not None:
-        if after.outputs != before.outputs or not np.allclose(
-            after.freq_hz, before.freq_hz, rtol=1e-9, atol=0
-        ):
-            raise ValueError(
-                f"{after.source}: the 'after' spectra must have the outputs and grid of {before.source}"
-            )
+        check_comparable(before, after)
         rows["optimized"] = {
             "rms": dict(zip(after.outputs, rms_over_regions(after.spectra).tolist(), strict=True)),
             "fro_pct": 100.0 * float(np.sqrt(fro_integral(after.spectra, w) / ref)),

@@ -17,6 +17,7 @@ from stagehil.spectra import Spectra
 from stagehil.viz import archetypes, figures
 from stagehil.viz.analysis import (
     DesignSummary,
+    check_comparable,
     design_curves,
     design_summary,
     inverse_disturbance,
@@ -130,6 +131,10 @@ def write_report(out_dir: Path | str, inputs: ReportInputs) -> dict[str, Path]:
             raise ValueError(
                 f"{s.source}: {name} outputs {s.outputs} differ from the design's axes {summary.axes}"
             )
+    if after is not None:
+        check_comparable(before, after)
+    if frd is not None and frd.axes != summary.axes:
+        raise ValueError(f"{frd.source}: FRD axes {frd.axes} differ from the design's axes {summary.axes}")
     out.mkdir(parents=True, exist_ok=True)
     chosen = resonance_frequencies(summary.banks["optimized"])
     designed = list(summary.banks["optimized"].axes)
