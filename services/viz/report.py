@@ -59,7 +59,7 @@ def markdown(summary: DesignSummary, measured: dict | None, figure_names: list[s
     axes = summary.axes
     head = "| setting | " + " | ".join(f"e_{a}" for a in axes) + " | \\|\\|W^-1 E\\|\\|_F |"
     rule = "|---" * (len(axes) + 2) + "|"
-    ref = summary.metrics["without"]["fro_integral"]
+    ref = summary.metrics["without"].get("fro_integral")
     lines = [
         "# stagehil design report",
         "",
@@ -75,8 +75,9 @@ def markdown(summary: DesignSummary, measured: dict | None, figure_names: list[s
     ]
     for name in ("without", "initial", "optimized"):
         m = summary.metrics[name]
-        pct = 100.0 * np.sqrt(m["fro_integral"] / ref) if ref else None
-        lines.append(_row(name, m["rms"], pct, axes))
+        fro = m.get("fro_integral")
+        pct = 100.0 * np.sqrt(fro / ref) if ref and fro is not None else None  # null: not finite
+        lines.append(_row(name, m.get("rms") or {}, pct, axes))
     if measured is not None:
         lines += ["", "Measured (the scans' spectra; `W` from the scan without filters):", "", head, rule]
         for name, row in measured.items():
