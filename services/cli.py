@@ -9,17 +9,44 @@ from pathlib import Path
 
 
 def _cmd_fmu_build(args: argparse.Namespace) -> int:
-    from stagehil.stage.fmu_build import build_fmu
+    from stagehil.safefile import unwritable_reason
+    from stagehil.stage.fmu_build import FmuBuildError, build_fmu
 
-    path = build_fmu(out=args.out, params=args.params)
+    if args.out is not None:  # checked before compiling (build_fmu's rule for where the copy goes)
+        target = args.out / "stage.fmu" if args.out.is_dir() or args.out.suffix != ".fmu" else args.out
+        problem = unwritable_reason(target) if target.parent.is_dir() else None
+        if problem:
+            return _error("fmu build", problem, 2)
+    try:
+        path = build_fmu(out=args.out, params=args.params)
+    except OSError as exc:  # a missing/unreadable --params or an unwritable --out or cache
+        return _error("fmu build", f"{exc.filename or ''}: {exc.strerror or exc}", 2)
+    except RecursionError:
+        return _error("fmu build", f"{args.params}: nested too deeply to parse", 2)
+    except (ValueError, FmuBuildError) as exc:  # bad parameter (named), TOML syntax, no or failing gcc
+        where = f"{args.params}: " if args.params is not None and isinstance(exc, ValueError) else ""
+        return _error("fmu build", f"{where}{exc}", 2)
     print(path)
     return 0
 
 
 def _cmd_example(args: argparse.Namespace) -> int:
+    """``stagehil example``: 0 written, 2 an unusable --out (checked first), 1 a failed write."""
     from stagehil.examples import write_example
+    from stagehil.safefile import unwritable_reason
 
-    for kind, path in write_example(args.out, seed=args.seed).items():
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return _error("example", f"--out {args.out}: {exc.strerror or exc}", 2)
+    for name in ("frd.npz", "spectra.npz", "design.toml"):
+        if (problem := unwritable_reason(args.out / name)) is not None:
+            return _error("example", problem, 2)
+    try:
+        paths = write_example(args.out, seed=args.seed)
+    except OSError as exc:
+        return _error("example", f"--out {args.out}: could not write ({exc})", 1)
+    for kind, path in paths.items():
         print(f"{kind}: {path}")
     return 0
 
@@ -75,6 +102,27 @@ def _zenoh_message(exc: BaseException) -> str:
     return re.sub(r"\s+at \S+\.rs:\d+\.?", "", text).strip()
 
 
+def _check_endpoint(option: str, endpoint: str) -> None:
+    """Refuse (ValueError) an IP endpoint zenoh would accept and then retry for seconds: a literal
+    address that is not an IPv4/IPv6 address (``tcp/999.1.1.1:7447``). Host names, ports (zenoh
+    refuses bad ones at once) and other protocols are left to zenoh."""
+    import ipaddress
+    import re
+
+    m = re.fullmatch(r"(tcp|udp|tls|quic)/(.*):([^:\]]*)", endpoint.split("#", 1)[0])
+    if not m:
+        return
+    host, where = m.group(2), f"{option} {endpoint}"
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif not re.fullmatch(r"[0-9.]+", host):
+        return  # a host name (or IPv6 without brackets: zenoh decides)
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise ValueError(f"{where}: {host!r} is not a valid IP address") from None
+
+
 def _zenoh_config(command: str, args: argparse.Namespace):
     """``(config, None)`` from the session arguments, or ``(None, exit code 2)`` with the message
     printed: bad endpoints are refused before anything long (an FMU build, a measurement) starts."""
@@ -82,6 +130,9 @@ def _zenoh_config(command: str, args: argparse.Namespace):
     from stagehil import bus
 
     try:
+        for option, endpoints in (("--listen", args.listen), ("--connect", args.connect)):
+            for endpoint in endpoints:
+                _check_endpoint(option, endpoint)
         return bus.zenoh_config(args.mode, tuple(args.listen), tuple(args.connect)), None
     except (ValueError, zenoh.ZError) as exc:
         return None, _error(command, f"bad zenoh endpoint or mode: {_zenoh_message(exc)}", 2)
@@ -141,11 +192,12 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     import json
 
     import zenoh
-    from stagehil.datafile import unwritable_reason
+    from stagehil.dataset import dataset_exists, dataset_name_reason, sidecar_path
     from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
     from stagehil.measure.client import StageClient, StageError
     from stagehil.measure.excitation import default_frd_experiments
     from stagehil.measure.service import check_design
+    from stagehil.safefile import InputLimitError, load_json_file, same_file_reason, unwritable_reason
 
     cmd = f"measure {args.measure_command}"
     if (code := _bad_stage_id(cmd, args.stage)) is not None:
@@ -153,17 +205,30 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     out = args.out
     if out.suffix != ".npz":
         return _error(cmd, f"--out {out}: a dataset is written as .npz (its .json sidecar beside it)", 2)
-    problem = unwritable_reason(out)
-    if problem:
-        return _error(cmd, problem, 2)
+    if (reason := dataset_name_reason(out.stem)) is not None:
+        return _error(cmd, f"--out {out}: {reason}", 2)
+    inputs = [("--filter", args.filter)] if getattr(args, "filter", None) is not None else []
+    for target in (out, sidecar_path(out)):
+        problem = unwritable_reason(target) or same_file_reason(target, inputs)
+        if problem:
+            return _error(cmd, problem, 2)
+    if dataset_exists(out.parent, out.stem) and not args.force:
+        return _error(
+            cmd,
+            f"--out {out}: the dataset exists ({out.name} or {sidecar_path(out).name}); not "
+            f"overwritten without --force",
+            2,
+        )
     design = None
     if getattr(args, "filter", None) is not None:
         try:
-            design = check_design(json.loads(args.filter.read_text()))
+            design = check_design(load_json_file(args.filter))
         except OSError as exc:
             return _error(cmd, f"--filter {args.filter}: {exc.strerror or exc}", 2)
         except json.JSONDecodeError as exc:
             return _error(cmd, f"--filter {args.filter}: not JSON ({exc})", 2)
+        except InputLimitError as exc:
+            return _error(cmd, f"--filter {exc}", 2)
         except ValueError as exc:
             return _error(cmd, f"--filter {args.filter}: {exc}", 2)
     config, code = _zenoh_config(cmd, args)
@@ -193,7 +258,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
             client.close()
     try:
         path = write_dataset(out.parent, out.stem, obj, sidecar)
-    except OSError as exc:
+    except (OSError, ValueError) as exc:
         return _error(cmd, f"--out {out}: could not write the dataset: {exc}", 1)
     print(f"{args.measure_command}: {result.stage_s:.1f} s stage time, {result.wall_s:.1f} s wall -> {path}")
     return 0
@@ -378,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--out", type=Path, required=True, help="dataset .npz (a .json sidecar is written beside it)"
         )
+        p.add_argument("--force", action="store_true", help="overwrite an existing dataset of that name")
         p.add_argument("--timeout", type=float, default=900.0, help="seconds to wait for one experiment")
         p.add_argument("--wait", type=float, default=15.0, help="seconds to wait for the stage to appear")
         _add_zenoh_arguments(p)
@@ -397,6 +463,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fmu_build.set_defaults(func=_cmd_fmu_build)
     _add_viz_commands(sub)
+
+    from stagehil.stack.cli import add_commands as add_stack_commands
+
+    add_stack_commands(sub)  # router, status, up, compose
     return parser
 
 

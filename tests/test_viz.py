@@ -304,7 +304,7 @@ def test_bad_report_and_record_input_is_refused(tmp_path, capsys, example):
     assert main(["report", "--design", str(tmp_path / "bad.json"), "--out", str(tmp_path / "o")]) == 2
     assert f"--design {tmp_path / 'bad.json'}: not JSON" in capsys.readouterr().err
     assert main(["report", "--design", str(tmp_path / "other.json"), "--out", str(tmp_path / "o")]) == 2
-    assert "not a stagehil.design/1 result (format 'stagehil.filterbank/1')" in capsys.readouterr().err
+    assert "design format is 'stagehil.filterbank/1', expected 'stagehil.design/1'" in capsys.readouterr().err
     assert (
         main(
             [

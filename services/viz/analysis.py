@@ -10,6 +10,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from stagehil import formats
 from stagehil.design.ccp import sensitivity_weights
 from stagehil.design.metrics import (
     cumulative_amplitude_spectrum,
@@ -43,19 +44,18 @@ class DesignSummary:
 
 
 def design_summary(result: Mapping) -> DesignSummary:
-    """Parse a ``stagehil.design/1`` dict; raises ValueError naming the missing or bad key."""
-    if not isinstance(result, Mapping) or result.get("format") != "stagehil.design/1":
-        got = result.get("format") if isinstance(result, Mapping) else type(result).__name__
-        raise ValueError(f"not a stagehil.design/1 result (format {got!r})")
+    """Parse a ``stagehil.design/1`` dict (both banks whatever their certificates: this is for
+    display, ``stagehil.formats.design_bank``); raises ValueError naming the missing or bad key."""
+    data = formats.check_design(dict(result) if isinstance(result, Mapping) else result)
+    banks = {k: formats.design_bank(data, k) for k in DESIGNED}
     try:
-        axes = tuple(result["axes"])
-        banks = {k: FilterBank.from_json(result["filters"][k]) for k in DESIGNED}
-        metrics = {k: dict(result["metrics"][k]) for k in ("without", *DESIGNED)}
-        stability = {k: dict(result.get("stability", {}).get(k) or {}) for k in DESIGNED}
-        iterations = tuple(dict(it) for it in result.get("iterations", []))
+        axes = tuple(data["axes"])
+        metrics = {k: dict(data["metrics"][k]) for k in ("without", *DESIGNED)}
+        stability = {k: dict(data.get("stability", {}).get(k) or {}) for k in DESIGNED}
+        iterations = tuple(dict(it) for it in data.get("iterations", []))
     except KeyError as exc:
         raise ValueError(f"design result lacks {exc}") from None
-    except (TypeError, AttributeError) as exc:
+    except (TypeError, AttributeError, ValueError) as exc:
         raise ValueError(f"design result is malformed: {exc}") from None
     for it in iterations:
         if not isinstance(it.get("k"), int) or not isinstance(it.get("gamma"), (int, float, type(None))):
@@ -66,9 +66,9 @@ def design_summary(result: Mapping) -> DesignSummary:
         metrics,
         stability,
         iterations,
-        str(result.get("status", "")),
-        str(result.get("message", "")),
-        str(result.get("objective", "")),
+        str(data.get("status", "")),
+        str(data.get("message", "")),
+        str(data.get("objective", "")),
     )
 
 
