@@ -10,7 +10,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from stagehil.datafile import DataError, unwritable_reason
+from stagehil.datafile import DataError
+from stagehil.safefile import load_json_file, unwritable_reason
 
 if TYPE_CHECKING:
     import zenoh
@@ -84,11 +85,13 @@ def run_report(
     if stage_rate_hz is not None and not (np.isfinite(stage_rate_hz) and stage_rate_hz > 0):
         return _error(cmd, f"--stage-rate must be > 0 Hz, got {stage_rate_hz}", 2)
     try:
-        result = json.loads(Path(design).read_text())
+        result = load_json_file(design)
     except OSError as exc:
         return _error(cmd, f"--design {design}: {exc.strerror or exc}", 2)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except json.JSONDecodeError as exc:
         return _error(cmd, f"--design {design}: not JSON ({exc})", 2)
+    except ValueError as exc:  # too large, nested too deeply, not UTF-8 (the message names the file)
+        return _error(cmd, f"--design: {exc}", 2)
     try:
         design_summary(result)
     except ValueError as exc:

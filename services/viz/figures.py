@@ -3,14 +3,15 @@ journal's Figs. 8-13 (Mae et al., IEEE/ASME TMECH 2024). Colours: :mod:`stagehil
 
 from __future__ import annotations
 
+import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from stagehil.safefile import write_atomic
 from stagehil.viz.analysis import DesignCurves, SpectraCurves
-from stagehil.viz.rrd import replacing
 from stagehil.viz.style import mpl
 
 SETTING_LABEL = {"without": "w/o", "initial": "ini", "optimized": "opt"}
@@ -27,8 +28,9 @@ def _figure(n: int, width: float = 6.0, height: float = 2.4, cols: int = 1) -> t
 
 def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
-    with replacing(path) as tmp:
-        fig.savefig(tmp, format="png")
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    write_atomic(path, buffer.getvalue())
     return path
 
 

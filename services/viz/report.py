@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 from stagehil.frd import FRD
+from stagehil.safefile import write_text_atomic
 from stagehil.spectra import Spectra
 from stagehil.viz import archetypes, figures
 from stagehil.viz.analysis import (
@@ -28,7 +29,7 @@ from stagehil.viz.analysis import (
     time_series,
 )
 from stagehil.viz.blueprint import blueprint
-from stagehil.viz.rrd import replacing, write_rrd
+from stagehil.viz.rrd import write_rrd
 
 UNIT = 1e9  # m -> nm, rad -> nrad
 
@@ -207,8 +208,7 @@ def write_report(out_dir: Path | str, inputs: ReportInputs) -> dict[str, Path]:
     )
     written["rrd"] = write_rrd(out / "report.rrd", items, bp)
     md = out / "report.md"
-    with replacing(md) as tmp:
-        tmp.write_text(text)
+    write_text_atomic(md, text)
     written["md"] = md
     for p in figs:
         written[p.stem] = p

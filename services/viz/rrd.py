@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import subprocess
-import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from pathlib import Path
 
 import rerun as rr
+from stagehil.safefile import write_atomic
 from stagehil.viz import analytics_off
 from stagehil.viz.archetypes import Item, send
 
@@ -36,37 +35,27 @@ def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
     return rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
 
 
-@contextlib.contextmanager
-def replacing(path: Path | str) -> Iterator[Path]:
-    """A fresh temporary file beside ``path`` (created exclusively, so never a planted symlink) that
-    replaces ``path`` when the block succeeds (a symlink at ``path`` is replaced, not followed) and
-    is removed when it fails."""
-    path = Path(path)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
+def recording_bytes(items: Iterable[Item], blueprint=None, recording_id: str | None = None) -> bytes:
+    """``items`` (and the ``blueprint``) encoded as one ``.rrd`` recording, in memory."""
+    rec = new_recording(recording_id)
     try:
-        yield tmp
-        os.replace(tmp, path)
+        memory = rec.memory_recording()
+        if blueprint is not None:
+            rec.send_blueprint(blueprint)
+        send(rec, items)
+        rec.flush()
+        return memory.drain_as_bytes()
     finally:
-        tmp.unlink(missing_ok=True)
+        rec.disconnect()
 
 
 def write_rrd(
     path: Path | str, items: Iterable[Item], blueprint=None, recording_id: str | None = None
 ) -> Path:
-    """Write ``items`` (and the ``blueprint``) to ``path`` as one recording; returns the path
-    (written to a temporary file first, see :func:`replacing`)."""
-    path = Path(path)
-    with replacing(path) as tmp:
-        rec = new_recording(recording_id)
-        try:
-            rec.save(tmp, default_blueprint=blueprint)
-            send(rec, items)
-            rec.flush()
-        finally:
-            rec.disconnect()
-    return path
+    """Write ``items`` (and the ``blueprint``) to ``path`` as one recording with the product's one
+    writer (``stagehil.safefile.write_atomic``); returns the path."""
+    write_atomic(path, recording_bytes(items, blueprint, recording_id))
+    return Path(path)
 
 
 def verify(path: Path | str, timeout_s: float = 120.0) -> tuple[bool, str]:
