@@ -4,6 +4,7 @@ in :mod:`stagehil.viz.report` and :mod:`stagehil.viz.recorder`."""
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 from pathlib import Path
@@ -137,9 +138,11 @@ def run_record(
     serve_port: int | None,
     experiments: int | None,
     stop: threading.Event,
+    nice: int = 10,
 ) -> int:
     """``stagehil viz record``: 0 when stopped (SIGINT/SIGTERM or ``experiments`` records), 2 bad
-    input, 1 failure (the gRPC server or Zenoh could not start)."""
+    input, 1 failure (the gRPC server or Zenoh could not start). The process lowers its own CPU
+    priority by ``nice`` (it only observes; a stage on the same machine keeps its speed)."""
     import zenoh
     from stagehil.viz.recorder import record
 
@@ -155,6 +158,9 @@ def run_record(
         return _error(cmd, f"--serve-port must be in 1..65535, got {serve_port}", 2)
     if experiments is not None and experiments < 1:
         return _error(cmd, f"--experiments must be >= 1, got {experiments}", 2)
+
+    if nice and hasattr(os, "nice"):
+        os.nice(nice)  # an observer: on a shared machine the stage keeps the CPU, the FIFO absorbs bursts
 
     def ready(url: str | None, alive: bool) -> None:
         where = f"; viewer: rerun --connect {url}" if url else ""
