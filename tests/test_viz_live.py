@@ -149,3 +149,19 @@ def test_live_record_of_a_real_stage_matches_the_published_batches(tmp_path, _te
     assert ok, text
     # nothing rerun-related was written to the (temporary) home: analytics are off
     assert not [p for p in _temporary_home.rglob("*") if "rerun" in p.name.lower()]
+
+
+@pytest.mark.slow
+def test_record_stops_on_sigterm_with_a_valid_file(tmp_path):
+    out, log = tmp_path / "idle.rrd", tmp_path / "idle.log"
+    proc = start_service("viz", "record", "--stage", "nobody14", "--out", str(out), log_path=log)
+    try:
+        _wait_for(log, "recording stage nobody14", proc)
+        _wait_for(log, "stage nobody14 is not visible on the bus yet", proc)
+    finally:
+        stop_all([proc])
+    assert proc.returncode == 0, log.read_text()
+    assert "recorded 0 samples in 0 batches, 0 experiment(s); 0 batch(es) lost" in log.read_text()
+    ok, text = verify(out)
+    assert ok, text
+    assert blueprint_count(out) == 1
