@@ -20,7 +20,7 @@ from stagehil.viz import paths
 from stagehil.viz.analysis import predicted_spectra
 from stagehil.viz.recorder import StageRecorder
 from stagehil.viz.report import ReportInputs, write_report
-from stagehil.viz.rrd import cli_env, new_recording, verify
+from stagehil.viz.rrd import cli_env, new_recording, verify, write_rrd
 from stagehil.viz.style import COLORS
 
 # --- the live recorder's conversion, in-process -------------------------------------------------
@@ -448,3 +448,33 @@ def test_report_refuses_inputs_that_do_not_fit_the_design(tmp_path, capsys, desi
     assert main([*base, "--spectra", str(tmp_path / "s.npz"), "--after", str(tmp_path / "short.npz")]) == 2
     assert "must have the outputs and grid of" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()  # refused before anything is written
+
+
+def test_the_rerun_cli_started_by_the_product_writes_no_analytics(tmp_path):
+    import subprocess
+
+    from stagehil.viz.rrd import rerun_cli
+
+    out = tmp_path / "r.rrd"
+    write_rrd(out, [])
+
+    def run(env: dict, home) -> list:
+        env = {
+            **env,
+            **{k: str(home / k.lower()) for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME")},
+        }
+        subprocess.run(
+            [str(rerun_cli()), "rrd", "verify", str(out)],
+            env=env,
+            check=True,
+            capture_output=True,
+            stdin=subprocess.DEVNULL,
+            timeout=60,
+        )
+        return sorted(p.relative_to(home) for p in home.rglob("*") if p.is_file())
+
+    assert run(cli_env(), tmp_path / "product") == []
+    # control: the same CLI with analytics left on records its usage (here into the temporary home;
+    # a fresh home is a first session, in which rerun sends nothing, so the control sends nothing)
+    plain = {k: v for k, v in os.environ.items() if k not in ("CI", "TELEMETRY_ENABLED")}
+    assert any("analytics" in str(p) for p in run(plain, tmp_path / "plain"))
