@@ -147,6 +147,12 @@ def test_report_rrd_holds_the_frd_spectra_and_design_curves(designed, report):
             g = np.abs(frd.response[keep, i, j])
             np.testing.assert_allclose(mag, 20 * np.log10(g), rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(
+                ents[f"/frd/{y}/{u}/lower_db"].scalars(paths.LOG_FREQUENCY)[1],
+                20 * np.log10(0.9 * g),
+                rtol=1e-12,
+                atol=1e-12,
+            )
+            np.testing.assert_allclose(
                 ents[f"/frd/{y}/{u}/upper_db"].scalars(paths.LOG_FREQUENCY)[1],
                 20 * np.log10(1.1 * g),
                 rtol=1e-12,

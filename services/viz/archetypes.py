@@ -179,7 +179,7 @@ def experiment_columns(stage: str, records: Sequence[dict], t: Sequence[float]) 
 
 def frd_items(frd: FRD, std: np.ndarray | None = None, exact: np.ndarray | None = None) -> list[Item]:
     """Magnitude (dB) and phase (deg, unwrapped) of every element of ``frd`` on ``log_frequency``;
-    ``std`` (n_f, n_y, n_u) adds the band ``|G| +- std`` (lower clipped at 1e-300); ``exact``
+    ``std`` (n_f, n_y, n_u) adds the band ``|G| +- std`` (the lower edge left out where std >= |G|); ``exact``
     (n_f, n_y, n_u) the true ``G`` on the same grid."""
     G = frd.response
     for name, arr in (("std", std), ("exact", exact)):
@@ -204,7 +204,9 @@ def frd_items(frd: FRD, std: np.ndarray | None = None, exact: np.ndarray | None 
                     _line(p("upper_db"), "|G| + std", COLORS["band"], 1.0),
                     _on_frequency(p("upper_db"), f, db(mag + std[:, i, j])),
                     _line(p("lower_db"), "|G| - std", COLORS["band"], 1.0),
-                    _on_frequency(p("lower_db"), f, db(np.maximum(mag - std[:, i, j], 1e-300))),
+                    _on_frequency(
+                        p("lower_db"), f, db(np.where(mag > std[:, i, j], mag - std[:, i, j], np.nan))
+                    ),
                 ]
             if exact is not None:
                 items += [
