@@ -15,6 +15,7 @@ from stagehil.design.engine import design, prepare
 from stagehil.design.metrics import scaling
 from stagehil.design.reference import reference_step
 from stagehil.examples import EXAMPLE_CONFIG, PEAKS_HZ, synthetic_data, two_dof_model
+from stagehil.filters import FilterBank
 from stagehil.frd import FRD
 
 
@@ -299,3 +300,142 @@ def test_low_frequency_extension_agrees_with_data_that_reaches_dc(example, resul
         assert a.verdict == b.verdict, (scale, a.reason, b.reason)
         verdicts.append(a.verdict)
     assert verdicts == ["stable", "stable", "unstable", "unstable", "unstable"]
+
+
+def test_constraints_hold_between_grid_points(example, config):
+    """With the v_u cones the bank satisfies gain, phase and v_u on a grid 50x finer than the constraint
+    grid around every filter peak (G interpolated as the engine does; v_u to 1e-4, it was exceeded
+    by up to 0.6 % between grid points before the check grid), and result.json reports the
+    worst ratio to each bound (<= 1)."""
+    from stagehil.design.ccp import sensitivity_weights
+
+    frd, spectra = example
+    res = design([frd], spectra, dataclasses.replace(config, v_u=1.5))
+    assert res.ok
+    data = res.to_json()["constraints"]["optimized"]
+    assert set(data) == {"gain", "phase", "v_u"} and all(v["ratio"] <= 1 + 1e-9 for v in data.values())
+    for axis in res.optimized.axes:
+        k = frd.axes.index(axis)
+        fine = np.unique(
+            np.concatenate(
+                [np.linspace(r.f_hz * 0.85, r.f_hz * 1.15, 30001) for r in res.optimized.filters[axis]]
+                + [frd.freq_hz]
+            )
+        )
+        g_lines = frd.response[:, k, k]
+        i = int(np.argmin(np.abs(1 + g_lines)))
+        g = frd.at(fine)[:, k, k]
+        ws, wu = sensitivity_weights(g, config.v_s, 1.5, fine, (frd.freq_hz[i], abs(1 + g_lines[i])))
+        z = 1 + g * res.optimized.response(fine, frd.axes)[:, k]
+        near = fine < frd.freq_hz[i]
+        assert np.min(np.abs(z) / ws) >= 1 - 1e-3  # |w_s|: the engine's peak is on its own finer grid
+        assert np.max(np.abs(z)[near] / wu[near]) <= 1 + 1e-4, axis
+        assert np.max(np.abs(np.angle(z / (1 + g)))) <= np.pi / 2 + 1e-9
+
+
+def test_infeasible_start_is_projected_and_the_design_ends_no_worse(example, config):
+    """Conference-like settings (v_s = 1/1.01, mean scaling, zeta = 0.1): the initial filters violate
+    the gain bound; they are projected onto the feasible set (recorded in result.json with the
+    violation) and the optimized bank is no worse than the projection (it used to end at 94 % after
+    restarting from 4 % of the initial filters)."""
+    frd, spectra = example
+    cfg = dataclasses.replace(config, v_s=1 / 1.01, scaling="mean", zeta=0.1)
+    res = design([frd], spectra, cfg)
+    assert res.ok and res.ccp.projection is not None
+    data = res.to_json()
+    proj = data["initial_projection"]
+    assert proj["violation"]["gain"]["ratio"] > 1 and proj["max_deviation"] > 0
+    assert "projected onto the feasible set" in res.ccp.iterations[1].note
+    projected = FilterBank.from_json(proj["filters"])
+    for gain_ratio, phase in _true_constraint_margins(frd, projected, cfg.v_s).values():
+        assert gain_ratio >= 1 - GAIN_TOL and phase <= np.pi / 2 + 1e-9
+    m = res.metrics
+    assert set(m) == {"without", "initial", "projected", "optimized"}
+    assert m["optimized"].fro_integral <= m["projected"].fro_integral
+    assert m["optimized"].fro_integral < m["without"].fro_integral
+
+
+def test_hf_gain_max_keeps_the_filters_near_one_at_high_frequency(example, config):
+    """design.hf_gain_max: |F_k(jw)| <= 1.05 above 60 Hz on a dense grid (the unconstrained design
+    reaches 1.18), reported in result.json's hf_guard; the design still improves and is certified."""
+    frd, spectra = example
+    f = np.geomspace(60.0, frd.freq_hz[-1], 20000)
+    free = design([frd], spectra, config)
+    assert np.abs(free.optimized.response(f, frd.axes)).max() > 1.1
+    res = design([frd], spectra, dataclasses.replace(config, hf_gain_max=1.05, hf_from_hz=60.0))
+    assert res.ok and res.stability["optimized"].verdict == "stable"
+    assert np.abs(res.optimized.response(f, frd.axes)).max() <= 1.05 * (1 + 1e-6)
+    guard = res.to_json()["hf_guard"]
+    assert guard["hf_gain_max"] == 1.05 and guard["hf_from_hz"] == 60.0
+    assert guard["max_gain"]["optimized"] <= 1.05
+    assert res.metrics["optimized"].fro_integral < res.metrics["initial"].fro_integral
+    with pytest.raises(ConfigError, match="go together"):
+        dataclasses.replace(config, hf_gain_max=1.05)
+    with pytest.raises(ConfigError, match=r"design.hf_gain_max must be >= 1"):
+        dataclasses.replace(config, hf_gain_max=0.9, hf_from_hz=60.0)
+
+
+@pytest.mark.slow  # every CCP step through cvxpy: ~3-5 s
+def test_cvxpy_solver_option_reaches_the_working_set_optimum(example, config):
+    """solver = "cvxpy:CLARABEL" runs every step through the cvxpy formulation; same optimum as the
+    default working set. An uninstalled solver is a ConfigError naming the installed ones."""
+    import cvxpy
+
+    frd, spectra = example
+    res = design([frd], spectra, dataclasses.replace(config, solver="cvxpy:CLARABEL"))
+    ref = design([frd], spectra, config)
+    assert res.ok and res.metrics["optimized"].fro_integral == pytest.approx(
+        ref.metrics["optimized"].fro_integral, rel=1e-3
+    )
+    missing = next(
+        s for s in ("MOSEK", "GUROBI", "XPRESS", "COPT", "NOT_A_SOLVER") if s not in cvxpy.installed_solvers()
+    )
+    with pytest.raises(ConfigError, match=f"cvxpy solver '{missing}' is not installed"):
+        design([frd], spectra, dataclasses.replace(config, solver=f"cvxpy:{missing}"))
+    with pytest.raises(ConfigError, match="design.solver must be"):
+        dataclasses.replace(config, solver="mosek")
+
+
+def test_local_maxima_equal_scipy_find_peaks():
+    """The resonance picker's peak finder (no scipy.signal import at start-up) against scipy's."""
+    import scipy.signal
+    from stagehil.design.resonances import local_maxima
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        x = rng.integers(0, 4, size=int(rng.integers(1, 40))).astype(float)  # many plateaus
+        np.testing.assert_array_equal(local_maxima(x), scipy.signal.find_peaks(x)[0])
+    x = rng.standard_normal(1000)
+    np.testing.assert_array_equal(local_maxima(x), scipy.signal.find_peaks(x)[0])
+
+
+def test_peak_densification_looks_at_every_interval_near_the_peak():
+    """Issue 10: the union of two grids put two lines 0.006 Hz apart around a 3.3 Hz peak
+    (zeta = 0.01, bandwidth 0.066 Hz, 8 lines per bandwidth need 0.008 Hz) with wide intervals on
+    both sides (the old rule looked at that interval only); the peak must still be densified across
+    +-5 bandwidths."""
+    from stagehil.design.engine import certification_grid
+    from stagehil.filters import Resonance
+
+    model = two_dof_model()
+    f = np.union1d(np.logspace(-1, np.log10(3000.0), 300), [3.290, 3.296])
+    frd = FRD(f, model.open_loop(f), model.axes, model.axes)
+    r = Resonance(3.293, 0.01, 0.1, 0.01)
+    grid = certification_grid(frd, [r])
+    bw = 2 * r.zeta * r.f_hz
+    window = grid[(grid > r.f_hz - 5 * bw) & (grid < r.f_hz + 5 * bw)]
+    assert window.size >= 70 and np.max(np.diff(window)) <= bw / 8 * (1 + 1e-9)
+
+
+def test_highs_and_clarabel_working_sets_agree(example, config, monkeypatch):
+    """The pure LP goes to HiGHS (warm-started dual simplex); the Clarabel path (used with cones, or
+    without highspy) reaches the same optimum on the same subproblems."""
+    from stagehil.design import lp
+
+    frd, spectra = example
+    res = design([frd], spectra, config)
+    problem = prepare([frd], spectra, config).problem
+    highs = [_solve_step(problem, rho, None)[0][-1] for rho in (res.ccp.history[0], res.ccp.history[-1])]
+    monkeypatch.setattr(lp, "_new_highs", lambda: None)
+    clar = [_solve_step(problem, rho, None)[0][-1] for rho in (res.ccp.history[0], res.ccp.history[-1])]
+    np.testing.assert_allclose(highs, clar, rtol=1e-6)

@@ -30,14 +30,16 @@ peak magnitude of their basis column and every row is normalized (the raw LP spa
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from stagehil.design.lp import ConeBlock, RowBlock, SubproblemError, WorkingSet, solve_subproblem
 
 _BOX = 1e4  # |rho_scaled| bound: keeps a working-set LP bounded; far outside any useful filter
+_REFINE_ROUNDS = 8  # re-solves of one step after adding violated check-grid points
 _MARGIN = 1e-7  # strict margin on normalized linear rows, so solver tolerance never violates them
 
 
@@ -69,17 +71,55 @@ class LoopConstraints:
     ws: np.ndarray  # |w_s| (n_c,)
     wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without an upper bound (v_u)
 
+    def with_points(self, idx: np.ndarray, other: LoopConstraints) -> LoopConstraints:
+        """This loop with the points ``idx`` of ``other`` (same axis, finer grid) appended (not sorted:
+        the existing rows keep their indices, so a working set stays valid)."""
+        wu = None if self.wu is None else np.concatenate([self.wu, other.wu[idx]])
+        return replace(
+            self,
+            freq_hz=np.concatenate([self.freq_hz, other.freq_hz[idx]]),
+            g=np.concatenate([self.g, other.g[idx]]),
+            phi=np.concatenate([self.phi, other.phi[idx]]),
+            ws=np.concatenate([self.ws, other.ws[idx]]),
+            wu=wu,
+        )
 
-def sensitivity_weights(g: np.ndarray, v_s: float, v_u: float | None) -> tuple[np.ndarray, np.ndarray | None]:
-    """``|w_s|`` (journal 22-23) and ``|w_u|`` (conference 28) from ``G_jj`` (n_c,)."""
+
+@dataclass(frozen=True)
+class HighFrequencyBound:
+    """``|F_j(jw)| <= value`` for one designed axis on ``freq_hz`` (the grid above ``hf_from_hz``)."""
+
+    axis: int  # position in ``DesignProblem.axes``
+    freq_hz: np.ndarray  # (n_h,)
+    phi: np.ndarray  # basis (n_h, p_j)
+    value: float
+
+
+def sensitivity_weights(
+    g: np.ndarray,
+    v_s: float,
+    v_u: float | None,
+    freq_hz: np.ndarray | None = None,
+    peak: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``|w_s|`` (journal 22-23) and ``|w_u|`` (conference 28) from ``G_jj`` (n_c,).
+
+    Above the SISO sensitivity peak ``|w_s|`` holds the peak's value and ``|w_u|`` is unbounded. The
+    peak is the minimum of ``|1 + G_jj|`` on this grid, or ``peak = (f_hz, |1 + G_jj|)`` given (with
+    ``freq_hz``), so that a finer check grid uses the same weights as the constraint grid.
+    """
     mag = np.abs(1.0 + g)
-    peak = int(np.argmin(mag))  # the SISO sensitivity peak
-    ws = v_s * mag.copy()
-    ws[peak + 1 :] = v_s * mag[peak]
+    if peak is None:
+        i = int(np.argmin(mag))
+        above = np.arange(mag.size) > i
+        peak_mag = mag[i]
+    else:
+        above = np.asarray(freq_hz) > peak[0]
+        peak_mag = peak[1]
+    ws = np.where(above, v_s * peak_mag, v_s * mag)
     wu = None
     if v_u is not None:
-        wu = v_u * mag.copy()
-        wu[peak + 1 :] = np.inf
+        wu = np.where(above, np.inf, v_u * mag)
     return ws, wu
 
 
@@ -93,6 +133,10 @@ class DesignProblem:
     A1: np.ndarray  # (n_o, n_e, n_y)
     phi_obj: tuple[np.ndarray, ...]  # per designed axis (n_o, p_j)
     loops: tuple[LoopConstraints, ...]
+    # the same constraints on a finer grid (parallel to ``loops``): checked after every solve, the
+    # violated points are added to ``loops`` (so the bank holds between the constraint grid's points)
+    checks: tuple[LoopConstraints, ...] = ()
+    hf: tuple[HighFrequencyBound, ...] = ()  # design option hf_gain_max
     scale: np.ndarray = field(init=False)  # (p,) variable scaling: rho_scaled = rho * scale
     slices: tuple[slice, ...] = field(init=False)
 
@@ -160,7 +204,78 @@ class DesignProblem:
                         f"axis {name}: {what} violated at {loop.freq_hz[i]:.4g} Hz (FRD {loop.frd}, "
                         f"|1 + G F| = {abs(z[i]):.4g}{limit})"
                     )
+        for hf in self.hf:
+            mag = np.abs(self.F(hf, rho))
+            i = int(np.argmax(mag))
+            if mag[i] > hf.value:
+                return (
+                    f"axis {self.axes[hf.axis].name}: hf_gain_max |F| <= {hf.value:g} violated at "
+                    f"{hf.freq_hz[i]:.4g} Hz (|F| = {mag[i]:.4g})"
+                )
         return None
+
+    def F(self, hf: HighFrequencyBound, rho: np.ndarray) -> np.ndarray:
+        """``F_j(rho)`` on the grid of ``hf``, (n_h,)."""
+        return 1.0 + _cmv(hf.phi, rho[self.slices[hf.axis]])
+
+    def margins(self, loop: LoopConstraints, rho: np.ndarray) -> dict[str, np.ndarray]:
+        """Per constraint the ratio to its bound (<= 1 satisfied) along ``loop``'s grid: ``gain``
+        ``|w_s| / |z|``, ``phase`` ``|angle(z / (1 + G))| / 90 deg``, ``v_u`` ``|z| / |w_u|``."""
+        z = self.z(loop, rho)
+        out = {
+            "gain": loop.ws / np.maximum(np.abs(z), 1e-300),
+            "phase": np.abs(np.angle(z / (1.0 + loop.g))) / (0.5 * math.pi),
+        }
+        if loop.wu is not None:
+            out["v_u"] = np.abs(z) / loop.wu
+        return out
+
+    def add_violated_points(self, rho: np.ndarray, tol: float = 1e-9, stencil: int = 1) -> int:
+        """Check ``rho`` on the finer ``checks`` grids; add every violated point (the peak of each
+        violation bump and ``stencil`` neighbours) to ``loops``. Returns the number added."""
+        added = 0
+        loops = list(self.loops)
+        for j, check in enumerate(self.checks):
+            worst = np.max(np.stack(list(self.margins(check, rho).values())), axis=0)
+            bad = worst > 1.0 + tol
+            if not bad.any():
+                continue
+            padded = np.concatenate([[-np.inf], worst, [-np.inf]])
+            peaks = np.flatnonzero(bad & (padded[1:-1] >= padded[:-2]) & (padded[1:-1] >= padded[2:]))
+            around = (peaks[:, None] + np.arange(-stencil, stencil + 1)).ravel()
+            idx = np.unique(np.clip(around, 0, worst.size - 1))
+            idx = idx[~np.isin(check.freq_hz[idx], loops[j].freq_hz)]
+            if idx.size:
+                loops[j] = loops[j].with_points(idx, check)
+                added += idx.size
+        self.loops = tuple(loops)
+        return added
+
+    def worst_ratios(self, rho: np.ndarray) -> dict[str, dict]:
+        """The worst ratio of every constraint to its bound over the check grids (or the constraint
+        grids without checks): ``{name: {"ratio", "axis", "f_hz", "frd"}}``; <= 1 means satisfied."""
+        out: dict[str, dict] = {}
+        for hf in self.hf:
+            r = np.abs(self.F(hf, rho)) / hf.value
+            i = int(np.argmax(r))
+            if "hf_gain" not in out or r[i] > out["hf_gain"]["ratio"]:
+                out["hf_gain"] = {
+                    "ratio": float(r[i]),
+                    "axis": self.axes[hf.axis].name,
+                    "f_hz": float(hf.freq_hz[i]),
+                    "frd": None,
+                }
+        for loop in self.checks or self.loops:
+            for name, r in self.margins(loop, rho).items():
+                i = int(np.argmax(r))
+                if name not in out or r[i] > out[name]["ratio"]:
+                    out[name] = {
+                        "ratio": float(r[i]),
+                        "axis": self.axes[loop.axis].name,
+                        "f_hz": float(loop.freq_hz[i]),
+                        "frd": loop.frd,
+                    }
+        return out
 
     # --- the linearized subproblem ------------------------------------------------------------
 
@@ -189,6 +304,7 @@ class DesignProblem:
                     n,
                     sl,
                     margin=True,
+                    axis=name,
                 )
             )
             v = np.conj(z0) / np.abs(z0)
@@ -200,6 +316,7 @@ class DesignProblem:
                     n,
                     sl,
                     margin=True,
+                    axis=name,
                 )
             )
             if loop.wu is not None:
@@ -208,7 +325,25 @@ class DesignProblem:
                 M[:, 0, sl] = np.real(gphi[keep])
                 M[:, 1, sl] = np.imag(gphi[keep])
                 m = np.stack([np.real(z0[keep]), np.imag(z0[keep])], axis=1)
-                cones.append(ConeBlock(f"upper bound (v_u) {name} FRD {loop.frd}", M, m, loop.wu[keep]))
+                cones.append(
+                    ConeBlock(
+                        f"upper bound (v_u) {name} FRD {loop.frd}",
+                        M,
+                        m,
+                        loop.wu[keep] * (1 - _MARGIN),
+                        axis=name,
+                    )
+                )
+        for hf in self.hf:
+            sl = self.slices[hf.axis]
+            name = self.axes[hf.axis].name
+            dphi = hf.phi * inv[sl][None, :]
+            M = np.zeros((hf.freq_hz.size, 2, n + 1))
+            M[:, 0, sl] = np.real(dphi)
+            M[:, 1, sl] = np.imag(dphi)
+            m = np.tile([1.0, 0.0], (hf.freq_hz.size, 1))
+            r = np.full(hf.freq_hz.size, hf.value * (1 - _MARGIN))
+            cones.append(ConeBlock(f"hf gain {name}", M, m, r, axis=name))
         box = np.zeros((2 * n, n + 1))
         box[:n, :n], box[n:, :n] = np.eye(n), -np.eye(n)
         rows.append(RowBlock("box", box, np.full(2 * n, _BOX), keep_all=True))
@@ -243,14 +378,16 @@ class DesignProblem:
         return RowBlock("objective", A / norm[:, None], const / norm)
 
 
-def _rows(name: str, coef: np.ndarray, b: np.ndarray, n: int, sl: slice, margin: bool) -> RowBlock:
+def _rows(
+    name: str, coef: np.ndarray, b: np.ndarray, n: int, sl: slice, margin: bool, axis: str | None = None
+) -> RowBlock:
     """Normalized rows ``coef @ x[sl] <= b`` embedded in the full variable vector (n + 1 with gamma)."""
     A = np.zeros((b.size, n + 1))
     A[:, sl] = coef
     norm = np.linalg.norm(A, axis=1)
     norm = np.where(norm > 0, norm, 1.0)
     b_n = b / norm - (_MARGIN if margin else 0.0)
-    return RowBlock(name, A / norm[:, None], b_n)
+    return RowBlock(name, A / norm[:, None], b_n, axis=axis)
 
 
 @dataclass(frozen=True)
@@ -274,6 +411,7 @@ class CCPResult:
     status: str  # "converged" | "max_iterations" | "failed"
     message: str
     history: list[np.ndarray]  # every accepted rho, in order (for certification fallback)
+    projection: Projection | None = None  # set when the initial design was infeasible
 
 
 def feasible_start(problem: DesignProblem, rho0: np.ndarray, steps: int = 40) -> tuple[np.ndarray, float]:
@@ -296,6 +434,86 @@ def feasible_start(problem: DesignProblem, rho0: np.ndarray, steps: int = 40) ->
     return lo * rho0, lo
 
 
+@dataclass(frozen=True)
+class Projection:
+    """An infeasible initial design moved onto the feasible set (:func:`project_feasible`).
+
+    ``violation``: the initial's worst ratio to each bound (``DesignProblem.worst_ratios``);
+    ``max_deviation``: ``max_i |rho_i - rho0_i| * scale_i`` of the projection (each parameter in units
+    of its basis column's peak, so ``|F - F0| <= max_deviation`` per resonance); ``lps``: LPs solved.
+    """
+
+    rho: np.ndarray
+    violation: dict[str, dict]
+    max_deviation: float
+    lps: int
+    note: str
+
+
+def project_feasible(
+    problem: DesignProblem, rho0: np.ndarray, *, max_lps: int = 20, rtol: float = 1e-3
+) -> Projection:
+    """The feasible filter nearest to ``rho0`` in the max-deviation sense (scaled parameters).
+
+    Each LP minimizes ``t`` with ``|x - x0| <= t`` (``x = rho * scale``) subject to the constraints
+    linearized at the current point (the gain tangent is inner, phase exact, the ``v_u`` cones): its
+    solution is feasible. Started at ``rho0`` (or, if that LP is infeasible, at the largest feasible
+    ``alpha * rho0``) and re-linearized at each solution until ``t`` improves by less than ``rtol``.
+    Raises ValueError (naming the constraint) if even ``rho = 0`` is infeasible.
+    """
+    rho0 = np.asarray(rho0, dtype=float)
+    violation = problem.worst_ratios(rho0)
+    n = problem.n_rho
+    x0 = rho0 * problem.scale
+    dev = np.zeros((2 * n, n + 1))
+    dev[:n, :n], dev[n:, :n] = np.eye(n), -np.eye(n)
+    dev[:, -1] = -1.0
+    dev_rows = RowBlock(
+        "deviation", dev / np.sqrt(2.0), np.concatenate([x0, -x0]) / np.sqrt(2.0), keep_all=True
+    )
+    c = np.zeros(n + 1)
+    c[-1] = -1.0
+    point, start_note = rho0, ""
+    best: tuple[np.ndarray, float] | None = None
+    lps = 0
+    for _ in range(max_lps):
+        _, rows, cones, _ = problem.linearize(point)
+        rows = [r for r in rows if r.name != "objective"] + [dev_rows]
+        x_cur = np.concatenate([point * problem.scale, [np.max(np.abs(point * problem.scale - x0))]])
+        try:
+            for _ in range(_REFINE_ROUNDS + 1):
+                sol = solve_subproblem(c, rows, cones, x_cur)
+                lps += 1
+                if not problem.add_violated_points(sol.x[:-1] / problem.scale):
+                    break
+                _, rows, cones, _ = problem.linearize(point)
+                rows = [r for r in rows if r.name != "objective"] + [dev_rows]
+        except SubproblemError as exc:
+            if best is not None or point is not rho0:
+                break
+            point, alpha = feasible_start(problem, rho0)
+            start_note = f" (linearized first at {alpha:.3g} x initial: {exc.status} at the initial point)"
+            continue
+        rho = sol.x[:-1] / problem.scale
+        if problem.violation(rho) is not None:
+            rho, _ = _backtrack(problem, point, rho) if problem.violation(point) is None else (point, 0.0)
+        t = float(np.max(np.abs(rho * problem.scale - x0)))
+        if problem.violation(rho) is None and (best is None or t < best[1]):
+            improved = best is None or t < best[1] * (1 - rtol)
+            best = (rho, t)
+            point = rho
+            if not improved:
+                break
+        else:
+            break
+    if best is None:
+        point, alpha = feasible_start(problem, rho0)
+        best = (point, float(np.max(np.abs(point * problem.scale - x0))))
+        start_note = f" (no LP solution: scaled back to {alpha:.3g} x initial)"
+    note = f"projected onto the feasible set: max deviation {best[1]:.3g} in {lps} LP(s){start_note}"
+    return Projection(best[0], violation, best[1], lps, note)
+
+
 def run_ccp(
     problem: DesignProblem,
     rho0: np.ndarray,
@@ -303,62 +521,90 @@ def run_ccp(
     tolerance: float = 1.001,
     max_iterations: int = 100,
     progress: Callable[[Iterate], None] | None = None,
+    step: StepSolver | None = None,
 ) -> CCPResult:
     """Algorithm 1: iterate linearize -> solve -> accept until ``gamma_k / gamma_(k-1) < tolerance``.
 
-    ``rho0`` (p,) is the initial design (it need not satisfy the gain constraint: if the first
-    subproblem is infeasible, the start is pulled back to the largest feasible ``alpha * rho0``).
-    Each accepted iterate satisfies the true constraints on the grid; on failure the last
-    accepted iterate (or no filter, ``rho = 0``) is returned with a message naming the axis.
+    ``step(problem, rho, warm) -> (x, warm)`` solves one subproblem (default: the working-set LP,
+    :func:`_solve_step`; :func:`cvxpy_step` for ``solver = "cvxpy:<NAME>"``).
+
+    ``rho0`` (p,) is the initial design; if it violates the constraints it is first projected onto
+    the feasible set (:func:`project_feasible`, recorded in ``CCPResult.projection``). Each accepted
+    iterate satisfies the true constraints on the grid; on failure the last accepted iterate (or no
+    filter, ``rho = 0``) is returned with a message naming the axis.
     """
     rho = np.asarray(rho0, dtype=float).copy()
     feasible = problem.violation(rho) is None
     iterations = [Iterate(0, problem.gamma(rho), 0.0, 0, "initial" + ("" if feasible else " (infeasible)"))]
     history: list[np.ndarray] = [rho.copy()] if feasible else []
-    prev_gamma = iterations[0].gamma if feasible else None
+    projection = None
+    if not feasible:
+        t0 = time.perf_counter()
+        try:
+            projection = project_feasible(problem, rho)
+        except ValueError as exc:
+            return _failed(problem, history, iterations, 1, exc)  # before the first step
+        rho = projection.rho.copy()
+        history.append(rho.copy())
+        iterations.append(Iterate(0, problem.gamma(rho), time.perf_counter() - t0, 0, projection.note))
+        if progress is not None:
+            progress(iterations[-1])
+    prev_gamma = problem.gamma(rho)
     status, message = "max_iterations", f"stopped after max_iterations = {max_iterations}"
     warm: WorkingSet | None = None
+    solve = step or _solve_step
     for k in range(1, max_iterations + 1):
         t0 = time.perf_counter()
         note = ""
         try:
-            try:
-                x_new, warm = _solve_step(problem, rho, warm)
-            except SubproblemError as exc:
-                if feasible:
-                    raise
-                rho, alpha = feasible_start(problem, rho)
-                feasible, prev_gamma = True, problem.gamma(rho)
-                history.append(rho.copy())
-                note = f"restarted from {alpha:.3g} x initial (subproblem {exc.status} at the initial point)"
-                iterations.append(Iterate(0, prev_gamma, 0.0, 0, note))
-                x_new, warm = _solve_step(problem, rho, None)
+            x_new, warm = solve(problem, rho, warm)
+            for _ in range(_REFINE_ROUNDS):  # the solution must hold between the grid's points too
+                if not problem.add_violated_points(x_new[:-1] / problem.scale):
+                    break
+                x_new, warm = solve(problem, rho, warm)  # appended rows: the working set stays valid
         except (SubproblemError, ValueError) as exc:
-            return _failed(problem, history, iterations, k, exc)
+            return _failed(problem, history, iterations, k, exc, projection)
         candidate = x_new[:-1] / problem.scale
         violated = problem.violation(candidate)
         if violated is not None:
-            if not feasible:
-                return _failed(
-                    problem, history, iterations, k, ValueError(f"step from the initial point: {violated}")
-                )
             candidate, t = _backtrack(problem, rho, candidate)
             note = f"backtracked to t = {t:.3g} ({violated})"
         gamma = problem.gamma(candidate)
-        if prev_gamma is not None and gamma < prev_gamma * (1 - 1e-9):
+        if gamma < prev_gamma * (1 - 1e-9):
             status, message = "converged", f"no further improvement at iteration {k}"
             break
         step = Iterate(k, gamma, time.perf_counter() - t0, warm.size, note)
         iterations.append(step)
         if progress is not None:
             progress(step)
-        rho, feasible = candidate, True
+        rho = candidate
         history.append(rho.copy())
-        if prev_gamma is not None and prev_gamma > 0 and gamma / prev_gamma < tolerance:
+        if prev_gamma > 0 and gamma / prev_gamma < tolerance:
             status, message = "converged", f"gamma_k / gamma_(k-1) = {gamma / prev_gamma:.6f} < {tolerance}"
             break
         prev_gamma = gamma
-    return CCPResult(history[-1], iterations, status, message, history)
+    return CCPResult(history[-1], iterations, status, message, history, projection)
+
+
+StepSolver = Callable[["DesignProblem", np.ndarray, "WorkingSet | None"], tuple[np.ndarray, "WorkingSet"]]
+
+
+def cvxpy_step(solver: str) -> StepSolver:
+    """A step solver running the cvxpy formulation of every row (``stagehil.design.reference``) with
+    the cvxpy solver ``solver`` (a name in ``cvxpy.installed_solvers()``)."""
+
+    def step(
+        problem: DesignProblem, rho: np.ndarray, warm: WorkingSet | None
+    ) -> tuple[np.ndarray, WorkingSet]:
+        from stagehil.design.reference import reference_step
+
+        try:
+            gamma, rho_new = reference_step(problem, rho, solver)
+        except Exception as exc:  # cvxpy raises SolverError, RuntimeError for a bad status
+            raise SubproblemError(type(exc).__name__, f"cvxpy with {solver}: {exc}") from exc
+        return np.concatenate([rho_new * problem.scale, [gamma]]), WorkingSet((), ())
+
+    return step
 
 
 def _solve_step(
@@ -389,8 +635,8 @@ def _diagnose(problem: DesignProblem, rho: np.ndarray) -> str:
     c, rows, cones, _ = problem.linearize(rho)
     x0 = np.concatenate([rho * problem.scale, [1.0]])
     for axis in problem.axes:
-        mine = [r for r in rows if r.name in ("objective", "box") or r.name.split(" ")[1] == axis.name]
-        mine_c = [cn for cn in cones if cn.name.split(" ")[2] == axis.name]
+        mine = [r for r in rows if r.axis in (None, axis.name)]
+        mine_c = [cn for cn in cones if cn.axis == axis.name]
         try:
             solve_subproblem(c, mine, mine_c, x0)
         except SubproblemError:
@@ -399,7 +645,12 @@ def _diagnose(problem: DesignProblem, rho: np.ndarray) -> str:
 
 
 def _failed(
-    problem: DesignProblem, history: list[np.ndarray], iterations: list[Iterate], k: int, exc: Exception
+    problem: DesignProblem,
+    history: list[np.ndarray],
+    iterations: list[Iterate],
+    k: int,
+    exc: Exception,
+    projection: Projection | None = None,
 ) -> CCPResult:
     """A failed run: the last accepted iterate (or no filter) and a message naming axis and iteration."""
     rho = history[-1] if history else np.zeros(problem.n_rho)
@@ -413,7 +664,7 @@ def _failed(
         message += f"; returning the last feasible iterate ({label})"
     else:
         message += "; returning no filter (rho = 0)"
-    return CCPResult(rho, iterations, "failed", message, history or [rho])
+    return CCPResult(rho, iterations, "failed", message, history or [rho], projection)
 
 
 def build_problem(
@@ -424,6 +675,8 @@ def build_problem(
     w: np.ndarray,
     phi_obj: Sequence[np.ndarray],
     loops: Sequence[LoopConstraints],
+    checks: Sequence[LoopConstraints] = (),
+    hf: Sequence[HighFrequencyBound] = (),
 ) -> DesignProblem:
     """Precompute ``X0 = D^+ (I + G) W`` and ``A1 = D^+ G W`` on the objective grid.
 
@@ -431,4 +684,6 @@ def build_problem(
     """
     A1 = (D_pinv @ G_obj) * w[None, None, :]
     X0 = D_pinv * w[None, None, :] + A1
-    return DesignProblem(objective, tuple(axes), X0, A1, tuple(phi_obj), tuple(loops))
+    return DesignProblem(
+        objective, tuple(axes), X0, A1, tuple(phi_obj), tuple(loops), tuple(checks), tuple(hf)
+    )

@@ -83,6 +83,14 @@ def run_design(
     except OSError as exc:
         print(f"stagehil design: error: {out}: could not write the result ({exc})", file=sys.stderr)
         return 1
+    proj = result.ccp.projection
+    if proj is not None:
+        worst = ", ".join(
+            f"{name} {v['ratio']:.4g} x its bound (axis {v['axis']}, {v['f_hz']:.4g} Hz)"
+            for name, v in proj.violation.items()
+            if v["ratio"] > 1
+        )
+        print(f"initial filters violate the constraints: {worst}; {proj.note}")
     print("RMS errors over all regions in nm (translations) and nrad (rotations):")
     print(result.table(unit_scale=1e9))
     for name, cert in result.stability.items():
