@@ -15,6 +15,7 @@ from stagehil.design.config import ConfigError, load_config
 from stagehil.design.engine import design
 from stagehil.design.inputs import check_inputs
 from stagehil.frd import FRD
+from stagehil.provenance import design_provenance
 from stagehil.safefile import (
     InputLimitError,
     load_json_file,
@@ -79,7 +80,7 @@ def run_design(
         print("stagehil design: error: out of memory (the input data is too large)", file=sys.stderr)
         return 2
     try:
-        write_json_atomic(out, result.to_json())
+        write_json_atomic(out, {**result.to_json(), "provenance": design_provenance(frd_paths, spectra_path)})
     except OSError as exc:
         print(f"stagehil design: error: {out}: could not write the result ({exc})", file=sys.stderr)
         return 1

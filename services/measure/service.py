@@ -27,7 +27,9 @@ restart, jobs the previous process left queued or running are ``failed`` with th
 from __future__ import annotations
 
 import logging
+import os
 import queue
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -36,9 +38,8 @@ from pathlib import Path
 from stagehil import bus, formats
 from stagehil.datafile import json_safe
 from stagehil.dataset import dataset_exists, dataset_name_reason
-from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
+from stagehil.measure.campaign import measure_dataset
 from stagehil.measure.client import StageClient
-from stagehil.measure.excitation import default_frd_experiments
 from stagehil.measure.journal import JobJournal
 from stagehil.safefile import MAX_DEPTH, nesting_depth
 
@@ -106,7 +107,15 @@ class Job:
 class MeasureService:
     """Zenoh front of the measurement campaigns for one stage."""
 
-    def __init__(self, session, stage_id: str, data_dir: Path, timeout_s: float = 900.0) -> None:
+    def __init__(
+        self,
+        session,
+        stage_id: str,
+        data_dir: Path,
+        timeout_s: float = 900.0,
+        listen: tuple[str, ...] = (),
+    ) -> None:
+        self.listen = tuple(listen)
         self.session, self.stage_id, self.data_dir, self.timeout_s = (
             session,
             stage_id,
@@ -150,28 +159,11 @@ class MeasureService:
         self.client.close()
 
     def _handler(self, command: str):
+        def answer(request: dict) -> dict:
+            return self._status() if command == "status" else self._submit(command, request)
+
         def handle(query) -> None:
-            try:
-                request = bus.decode_json(
-                    query.payload.to_bytes() if query.payload is not None else None, f"{command} request"
-                )
-                reply = self._status() if command == "status" else self._submit(command, request)
-            except ValueError as exc:
-                reply = {"ok": False, "error": f"{command}: {exc}"}
-            except RecursionError:
-                reply = {"ok": False, "error": f"{command}: the request is nested too deeply to parse"}
-            except Exception as exc:  # every query gets an answer: the caller must not wait in vain
-                log.exception("%s request failed", command)
-                reply = {"ok": False, "error": f"{command}: internal error: {exc!r}"}
-            try:
-                payload = bus.encode_json(reply)
-            except Exception as exc:
-                log.exception("%s reply not encodable", command)
-                payload = bus.encode_json({"ok": False, "error": f"{command}: internal error: {exc!r}"})
-            try:
-                query.reply(query.key_expr, payload)
-            finally:
-                query.drop()  # end the query now (a logged traceback may keep a reference to it)
+            bus.answer_query(query, command, answer, log)
 
         return handle
 
@@ -207,6 +199,10 @@ class MeasureService:
             return {
                 "ok": True,
                 "stage": self.stage_id,
+                "stage_alive": self.client.stage_alive,
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "listen": list(self.listen),
                 "data_dir": str(self.data_dir),
                 "jobs": [j.to_dict() for j in self._all.values()],
             }
@@ -225,13 +221,9 @@ class MeasureService:
                 job.state = "running"
                 self._persist(job)
             try:
-                if job.kind == "frd":
-                    result = measure_frd(self.client, default_frd_experiments(), self.timeout_s)
-                    data = result.estimate.frd
-                else:
-                    result = measure_spectra(self.client, job.design, self.timeout_s)
-                    data = result.spectra
-                path = write_dataset(self.data_dir, job.name, data, result.sidecar(self.stage_id))
+                path, result = measure_dataset(
+                    self.client, job.kind, self.data_dir, job.name, job.design, self.timeout_s
+                )
                 with self._lock:
                     job.summary = json_safe({"stage_s": result.stage_s, "wall_s": result.wall_s})
                     job.path, job.state = str(path), "done"
@@ -262,12 +254,19 @@ def serve(
     connect: tuple[str, ...] = (),
     stop: threading.Event | None = None,
 ) -> None:
-    """Run the measurement service for ``stage_id`` until ``stop`` is set."""
-    import zenoh
+    """Run the measurement service for ``stage_id`` until ``stop`` is set.
 
+    Raises ``bus.DuplicateIdError`` if a measurement service for this stage is alive on the bus;
+    warns if nobody can reach it (no endpoint) or a connect endpoint is unreachable."""
     stop = stop or threading.Event()
-    with zenoh.open(bus.zenoh_config(mode, listen, connect)) as session:
-        service = MeasureService(session, stage_id, data_dir)
+    with bus.open_session(bus.zenoh_config(mode, listen, connect)) as session:
+        what = f"measurement service of stage {stage_id}"
+        for warning in bus.reachability_warnings(session, what, listen, connect):
+            log.warning("%s", warning)
+        bus.refuse_duplicate(
+            session, bus.measure_key(stage_id), bus.measure_key(stage_id, "cmd/status"), what
+        )
+        service = MeasureService(session, stage_id, data_dir, listen=tuple(listen))
         log.info("measurement service for stage %s, data in %s", stage_id, data_dir)
         try:
             stop.wait()
