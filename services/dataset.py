@@ -49,16 +49,17 @@ def dataset_name_reason(name: object) -> str | None:
     return None
 
 
-def publish_dataset(directory: Path | str, name: str, obj, sidecar: dict) -> Path:
-    """Write ``<directory>/<name>.npz`` (``obj.save``: an FRD or Spectra) and then its sidecar with
-    the npz digest; returns the npz path. Raises ValueError for a bad name, OSError on write errors."""
+def publish_dataset(directory: Path | str, name: str, obj, sidecar: dict, extra: dict | None = None) -> Path:
+    """Write ``<directory>/<name>.npz`` (``obj.save``: an FRD or Spectra; ``extra`` arrays beside, e.g.
+    a spectra's scan record) and then its sidecar with the npz digest; returns the npz path. Raises
+    ValueError for a bad name, OSError on write errors."""
     reason = dataset_name_reason(name)
     if reason:
         raise ValueError(reason)
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{name}.npz"
-    digest = obj.save(path)
+    digest = obj.save(path) if extra is None else obj.save(path, extra=extra)
     write_json_atomic(
         sidecar_path(path), {**sidecar, "file": path.name, DIGEST_KEY: digest, "created": time.time()}
     )

@@ -17,6 +17,7 @@ from stagehil import bus
 from stagehil.design.config import AxisConfig, DesignConfig
 from stagehil.design.engine import design
 from stagehil.design.metrics import fro_integral, scaling
+from stagehil.design.timedomain import load_scan_record
 from stagehil.frd import FRD
 from stagehil.measure import service as measure_service
 from stagehil.measure.client import StageError
@@ -137,23 +138,50 @@ def test_two_identical_scans_agree_apart_from_noise(measured):
 
 
 @pytest.mark.slow
-def test_design_on_measured_data_lowers_the_measured_frobenius_figure(rig, measured):
-    session, _, _ = rig
+def test_design_on_measured_data_lowers_the_measured_frobenius_figure_as_predicted(rig, measured, tmp_path):
+    session, root, p_stage = rig
     frd, (s1, _) = measured
+    record = load_scan_record(root / "data" / "scan1.npz")
+    assert record is not None and record.n > 0
     config = DesignConfig(axes={a: AxisConfig(None, 3, 0.5) for a in ("x", "z", "theta_x", "theta_y")})
-    result = design([frd], s1, config)
+    result = design([frd], s1, config, record=record)
     assert result.ok and result.stability["optimized"].verdict == "stable", result.stability[
         "optimized"
     ].reason
-    after = Spectra.load(_job(session, "spectra", {"name": "scan-opt", "design": result.to_json()})["path"])
+    job = _job(session, "spectra", {"name": "scan-opt", "design": result.to_json()})
+    after = Spectra.load(job["path"])
     w = scaling(s1.spectra, "rms")
     ratio = np.sqrt(fro_integral(after.spectra, w) / fro_integral(s1.spectra, w))
-    predicted = np.sqrt(result.metrics["optimized"].fro_integral / result.metrics["without"].fro_integral)
+    predicted = result.prediction["time_domain"]["figure_pct"]
+    steady = result.prediction["steady_state"]["figure_pct"]
     print(
         f"normalized Frobenius figure: measured {100 * ratio:.1f} % of no filter "
-        f"(predicted {100 * predicted:.1f} %)"
+        f"(predicted: time domain {predicted:.1f} %, steady state {steady:.1f} %)"
     )
-    assert ratio < 1.0
+    assert abs(100 * ratio - predicted) < 3.0  # the promise is what is measured (bench: within 0.1)
+    assert 100 * ratio < 95.0
+    # the service computed the same comparison, and recorded it in the job and the sidecar
+    comparison = job["comparison"]
+    assert comparison["measured"]["figure_pct"] == pytest.approx(100 * ratio, abs=1e-6)
+    assert comparison["time_domain"]["figure_pct"] == pytest.approx(predicted)
+    sidecar = json.loads((root / "data" / "scan-opt.json").read_text())
+    assert sidecar["comparison"]["measured"]["figure_pct"] == pytest.approx(100 * ratio, abs=1e-6)
+    for axis in config.axes:
+        assert comparison["measured"]["per_axis_pct"][axis] == pytest.approx(
+            comparison["time_domain"]["per_axis_pct"][axis], abs=3.0
+        )
+    # the CLI prints the same comparison
+    (tmp_path / "result.json").write_text(json.dumps(result.to_json()))
+    cmd = [sys.executable, "-m", "stagehil.cli", "measure", "spectra", "--stage", STAGE]
+    cmd += ["--connect", f"tcp/127.0.0.1:{p_stage}", "--filter", str(tmp_path / "result.json")]
+    res = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "cli-opt.npz")], capture_output=True, text=True, timeout=300
+    )
+    assert res.returncode == 0, res.stderr
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("measured "))
+    measured_cli = float(line.split()[1])
+    assert abs(measured_cli - predicted) < 3.0 and f"time domain {predicted:.1f} %" in line, line
+    assert "per axis, measured / time domain / steady state %: x " in res.stdout
 
 
 @pytest.mark.slow

@@ -12,8 +12,9 @@ from stagehil.datafile import DataError
 from stagehil.dataset import check_sidecar, sidecar_path
 from stagehil.design.ccp import Iterate
 from stagehil.design.config import ConfigError, load_config
-from stagehil.design.engine import design
+from stagehil.design.engine import DesignResult, design
 from stagehil.design.inputs import check_inputs
+from stagehil.design.timedomain import load_scan_record
 from stagehil.frd import FRD
 from stagehil.provenance import design_provenance
 from stagehil.safefile import (
@@ -36,19 +37,51 @@ def _progress(it: Iterate) -> None:
     )
 
 
+def prediction_table(result: DesignResult) -> str:
+    """The predicted figures of the optimized filters, per axis and overall (no filter = 100 %)."""
+    pred = result.prediction or {}
+    rows = [("steady state", pred.get("steady_state"))]
+    td = pred.get("time_domain")
+    rows.append(("time domain", td))
+    axes = result.axes
+    head = "predicted figure %".ljust(20) + "".join(a.rjust(9) for a in axes) + "overall".rjust(9)
+    lines = [head, "-" * len(head)]
+    for name, fig in rows:
+        if fig is None:
+            lines.append(name.ljust(20) + "(the spectra file has no scan record: not predicted)")
+            continue
+        cells = "".join(f"{fig['per_axis_pct'][a]:9.1f}" for a in axes)
+        lines.append(name.ljust(20) + cells + f"{fig['figure_pct']:9.1f}")
+    if td is not None:
+        lines.append("time domain: the whole recorded scan through the filtered loop (what a scan measures)")
+    return "\n".join(lines)
+
+
 def run_design(
-    frd_paths: Sequence[Path], spectra_path: Path, config_path: Path, out: Path, quiet: bool = False
+    frd_paths: Sequence[Path],
+    spectra_path: Path,
+    config_path: Path,
+    out: Path,
+    quiet: bool = False,
+    report_dir: Path | None = None,
 ) -> int:
-    """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input)."""
+    """CLI body: returns the exit code (0 ok, 1 optimization failed, 2 bad input). ``report_dir``:
+    also write the report there (``stagehil.viz.report``) right after the design."""
     inputs = [("--frd", p) for p in frd_paths] + [("--spectra", spectra_path), ("--config", config_path)]
     inputs += [(f"{opt} (its dataset sidecar)", sidecar_path(p)) for opt, p in inputs[:-1]]
     problem = unwritable_reason(out) or same_file_reason(out, inputs)
+    if problem is None and report_dir is not None:
+        from stagehil.viz.cli import report_dir_problem
+
+        problem = report_dir_problem(report_dir)
+        problem = problem and f"--report {report_dir}: {problem}"
     if problem:
         print(f"stagehil design: error: {problem}", file=sys.stderr)
         return 2
     try:
         frds = [FRD.load(p) for p in frd_paths]
         spectra = Spectra.load(spectra_path)
+        record = load_scan_record(spectra_path)
         config = load_config(config_path)
         for path in [*frd_paths, spectra_path]:
             check_sidecar(path)
@@ -57,8 +90,9 @@ def run_design(
             print(
                 f"design: {config.objective}, band {config.band_hz[0]}-{config.band_hz[1]} Hz, "
                 f"{len(frds)} FRD(s), {len(spectra.regions)} regions, axes {', '.join(config.axes)}"
+                + (f"; scan record of {record.n} samples" if record is not None else "; no scan record")
             )
-        result = design(frds, spectra, config, progress=None if quiet else _progress)
+        result = design(frds, spectra, config, progress=None if quiet else _progress, record=record)
     except np.linalg.LinAlgError as exc:
         print(f"stagehil design: error: numerical failure ({exc})", file=sys.stderr)
         return 1
@@ -83,15 +117,35 @@ def run_design(
         print(f"initial filters violate the constraints: {worst}; {proj.note}")
     print("RMS errors over all regions in nm (translations) and nrad (rotations):")
     print(result.table(unit_scale=1e9))
+    print(prediction_table(result))
     for name, cert in result.stability.items():
         print(f"stability ({name}): {cert.verdict} - {cert.reason}")
     print(
         f"{result.ccp.status}: {result.ccp.message}; {len(result.ccp.iterations) - 1} iterations, "
         f"{result.elapsed_s:.3f} s -> {out}"
     )
+    if report_dir is not None:
+        from stagehil.viz.report import ReportInputs, write_report
+
+        cfg = result.config
+        report_inputs = ReportInputs(
+            result.to_json(), frds[0], spectra, v_s=cfg.v_s, v_u=cfg.v_u, scaling=cfg.scaling
+        )
+        try:
+            written = write_report(report_dir, report_inputs)
+        except (OSError, ValueError) as exc:
+            print(f"stagehil design: error: --report {report_dir}: {exc}", file=sys.stderr)
+            return 1
+        print(f"report -> {written['md']}, {written['rrd']} and {len(written) - 2} figures")
     if not result.ok:
         print(f"stagehil design: error: {result.ccp.message}", file=sys.stderr)
         return 1
+    if "time-domain acceptance: no candidate" in result.ccp.message:
+        print(
+            "stagehil design: warning: no designed filter is predicted to lower the measured figure; "
+            "the result carries no filter (rho = 0)",
+            file=sys.stderr,
+        )
     if result.stability["optimized"].verdict != "stable":
         print(
             f"stagehil design: warning: the optimized filters are not certified stable "

@@ -16,13 +16,16 @@ import numpy as np
 from stagehil import dataset
 from stagehil.axes import AXES
 from stagehil.dataset import publish_dataset
+from stagehil.design.timedomain import ScanRecord
 from stagehil.frd import FRD
 from stagehil.measure.client import StageClient, StageError, experiment_name
+from stagehil.measure.comparison import compare
 from stagehil.measure.excitation import default_frd_experiments
 from stagehil.measure.frd import FRDEstimate, estimate_frd
 from stagehil.measure.spectra import scan_spectra
 from stagehil.multisine import MultisineSpec
 from stagehil.spectra import Spectra
+from stagehil.stage.model import load_stage_params
 
 SCAN_DETREND = "linear"  # see stagehil.measure.spectra: the quasi-static trend is not the filters' job
 
@@ -59,8 +62,11 @@ class SpectraMeasurement:
     filter: dict | None  # the filter bank the stage ran the scan with (its end record; None = none)
     stage_s: float
     wall_s: float
+    record: ScanRecord | None = None  # the scan's whole error record (stored in the npz: scan_*)
+    comparison: dict | None = None  # with a design: measured figure vs its predictions (comparison.py)
 
     def sidecar(self, stage: str) -> dict:
+        window_s = self.record.window_s if self.record is not None else 0.5
         return {
             "kind": "spectra",
             "stage": stage,
@@ -71,8 +77,13 @@ class SpectraMeasurement:
             "outputs": list(self.spectra.outputs),
             "rms_time": self.rms.tolist(),
             "filter": self.filter,
-            "window": "rectangular, last 0.5 s of each region's constant-velocity segment",
+            "window": f"rectangular, last {window_s:g} s of each region's constant-velocity segment",
+            "window_s": window_s,
             "detrend": SCAN_DETREND,
+            "scan_record": None
+            if self.record is None
+            else {"samples": self.record.n, "rate_hz": self.record.rate_hz, "t0_s": self.record.t0_s},
+            "comparison": self.comparison,
         }
 
 
@@ -98,9 +109,11 @@ def measure_spectra(
     design: dict | None = None,
     timeout_s: float = 600.0,
     freq_hz: np.ndarray | None = None,
+    window_s: float | None = None,
 ) -> SpectraMeasurement:
     """Scan the 8 regions (after installing ``design``'s filters, or clearing them) and return the
-    error spectra of the last 0.5 s of each region.
+    error spectra of the last ``window_s`` (default ``stage.toml [scan] window_s``) of each region,
+    with the scan's whole error record (for the time-domain prediction of a design).
 
     The sidecar's ``filter`` is the bank the stage says it ran the scan with (its end-of-experiment
     record); if that is not the bank installed here (another client changed it in between), the
@@ -114,11 +127,30 @@ def measure_spectra(
             f"installed for it (changed by another client in between): {_describe(data.filter)} instead "
             f"of {_describe(installed)}"
         )
+    if window_s is None:
+        window_s = load_stage_params().scan.window_s
     spectra, rms = scan_spectra(
-        data.t, data.error, data.region, data.phase, data.rate_hz, freq_hz=freq_hz, detrend=SCAN_DETREND
+        data.t,
+        data.error,
+        data.region,
+        data.phase,
+        data.rate_hz,
+        freq_hz=freq_hz,
+        last_s=window_s,
+        detrend=SCAN_DETREND,
+    )
+    record = ScanRecord(
+        data.rate_hz, data.error, data.region, data.phase, AXES, window_s, SCAN_DETREND, float(data.t[0])
     )
     return SpectraMeasurement(
-        spectra, rms, data.experiment, data.filter, data.t.size / data.rate_hz, time.perf_counter() - t0
+        spectra,
+        rms,
+        data.experiment,
+        data.filter,
+        data.t.size / data.rate_hz,
+        time.perf_counter() - t0,
+        record,
+        compare(design, spectra) if design is not None else None,
     )
 
 
@@ -155,7 +187,8 @@ def measure_dataset(
     else:
         raise ValueError(f"measurement kind must be 'frd' or 'spectra', got {kind!r}")
     try:
-        path = write_dataset(directory, name, data, result.sidecar(client.stage_id))
+        record = getattr(result, "record", None)  # spectra: the scan's error record (scan_* arrays)
+        path = write_dataset(directory, name, data, result.sidecar(client.stage_id), record)
     except (OSError, ValueError) as exc:
         raise DatasetWriteError(f"could not write the dataset {name!r} in {directory}: {exc}") from exc
     return path, result
@@ -165,10 +198,14 @@ class DatasetWriteError(RuntimeError):
     """The measurement succeeded but its dataset could not be written (disk, name, permissions)."""
 
 
-def write_dataset(directory: Path, name: str, obj: FRD | Spectra, sidecar: dict) -> Path:
-    """Publish ``<directory>/<name>.npz`` and its ``.json`` sidecar (``stagehil.dataset``: the npz
-    first, then the sidecar carrying its sha256); returns the npz path."""
-    return publish_dataset(directory, name, obj, sidecar)
+def write_dataset(
+    directory: Path, name: str, obj: FRD | Spectra, sidecar: dict, record: ScanRecord | None = None
+) -> Path:
+    """Publish ``<directory>/<name>.npz`` (with a spectra's scan ``record``, if given: the ``scan_*``
+    arrays) and its ``.json`` sidecar (``stagehil.dataset``: the npz first, then the sidecar carrying
+    its sha256); returns the npz path."""
+    extra = record.to_arrays() if record is not None else None
+    return publish_dataset(directory, name, obj, sidecar, extra)
 
 
 def load_sidecar(path: Path) -> dict:

@@ -40,6 +40,7 @@ from stagehil.datafile import json_safe
 from stagehil.dataset import dataset_exists, dataset_name_reason
 from stagehil.measure.campaign import measure_dataset
 from stagehil.measure.client import StageClient
+from stagehil.measure.comparison import describe
 from stagehil.measure.journal import JobJournal
 from stagehil.safefile import MAX_DEPTH, nesting_depth
 
@@ -224,8 +225,13 @@ class MeasureService:
                 path, result = measure_dataset(
                     self.client, job.kind, self.data_dir, job.name, job.design, self.timeout_s
                 )
+                comparison = getattr(result, "comparison", None)  # with a design: measured vs predicted
+                if comparison is not None:
+                    log.info("job %s: %s", job.id, describe(comparison))
                 with self._lock:
-                    job.summary = json_safe({"stage_s": result.stage_s, "wall_s": result.wall_s})
+                    job.summary = json_safe(
+                        {"stage_s": result.stage_s, "wall_s": result.wall_s, "comparison": comparison}
+                    )
                     job.path, job.state = str(path), "done"
                     self._persist(job)
                 self._notices.put(

@@ -126,12 +126,14 @@ class ScanRegion:
 
 @dataclass(frozen=True, eq=False)
 class ScanGeometry:
-    """Scan velocity (m/s), region length (m), row y positions (m), column x-centres (m)."""
+    """Scan velocity (m/s), region length (m), row y positions (m), column x-centres (m), and the
+    measured window (s): the last ``window_s`` of each region's constant-velocity segment."""
 
     velocity: float
     region_length: float
     rows_y: np.ndarray
     columns_x: np.ndarray
+    window_s: float = 0.5
 
     def regions(self) -> tuple[ScanRegion, ...]:
         """The scan regions, numbered from 1 row-major (rows outer, columns inner)."""
@@ -241,15 +243,23 @@ def parse_stroke(stroke: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def parse_scan(scan_d: dict[str, Any]) -> ScanGeometry:
-    """``[scan]``: velocity (m/s), region length (m), row y and column x positions (m)."""
+    """``[scan]``: velocity (m/s), region length (m), row y and column x positions (m), and the
+    measured window ``window_s`` (s, optional, default 0.5; at most a region's travel time)."""
     rows_y = np.array(_get(scan_d, "rows_y", "scan"), dtype=float)
     cols_x = np.array(_get(scan_d, "columns_x", "scan"), dtype=float)
-    return ScanGeometry(
+    scan = ScanGeometry(
         velocity=_positive(_get(scan_d, "velocity", "scan"), "scan.velocity"),
         region_length=_positive(_get(scan_d, "region_length", "scan"), "scan.region_length"),
         rows_y=_ro(rows_y, rows_y.shape, "scan.rows_y"),
         columns_x=_ro(cols_x, cols_x.shape, "scan.columns_x"),
+        window_s=_positive(scan_d.get("window_s", 0.5), "scan.window_s"),
     )
+    if scan.window_s > scan.region_length / scan.velocity:
+        raise ValueError(
+            f"stage parameter 'scan.window_s' = {scan.window_s} s is longer than a region's "
+            f"constant-velocity travel (region_length / velocity = {scan.region_length / scan.velocity} s)"
+        )
+    return scan
 
 
 def parse_floor(floor_d: dict[str, Any]) -> FloorVibration:
