@@ -207,23 +207,17 @@ class MeasurementJobs:
             pool.submit(self._run, job_id, stage, kind, design)
 
     def _run(self, job_id: str, stage: str, kind: str, design: dict | None) -> None:
-        from stagehil.measure.campaign import measure_frd, measure_spectra, write_dataset
+        from stagehil.measure.campaign import measure_dataset
         from stagehil.measure.client import StageClient
-        from stagehil.measure.excitation import default_frd_experiments
 
         if not self.store.start_job(job_id):
             return
         client = StageClient(self.session, stage)
         try:
-            if kind == "frd":
-                result = measure_frd(client, default_frd_experiments(), self.timeout_s)
-                obj = result.estimate.frd
-            else:
-                result = measure_spectra(client, design, self.timeout_s)
-                obj = result.spectra
             dataset_id = new_id("dataset")
-            path = write_dataset(
-                self.store.datasets_dir, dataset_id, obj, {**result.sidecar(stage), "job": job_id}
+            # the measurement job as the CLI and the measurement service run it (files named by the id)
+            path, result = measure_dataset(
+                client, kind, self.store.datasets_dir, dataset_id, design, self.timeout_s
             )
             sidecar = json.loads(path.with_suffix(".json").read_text())
             self.store.add_dataset(
@@ -233,7 +227,7 @@ class MeasurementJobs:
                 filename=f"{kind}-{job_id}.npz",
                 stage=stage,
                 origin={"measurement": job_id},
-                meta=metadata(obj),
+                meta=metadata(read_dataset(path, kind)),
                 sidecar=sidecar,
                 size=path.stat().st_size,
                 sha256=sha256_of(path),
