@@ -7,6 +7,7 @@ filters (robust design).
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -479,10 +480,12 @@ def design(
     cert_opt = certify_bank(frds, optimized)
     if cert_opt.verdict == "unstable":
         optimized, cert_opt = _certified_fallback(frds, prep, result, cert_opt)
-    td, candidates = None, None
+    td, candidates, td_initial = None, None, None
     if record is not None:
         predictor = ScanPredictor(record, frds[0], spectra.freq_hz, config.scaling)
         optimized, cert_opt, td, candidates = _accept_by_time_domain(frds, prep, result, predictor)
+        with contextlib.suppress(ValueError):  # no decaying response: the initial filters are unstable
+            td_initial = predictor.predict(prep.initial)
     metrics = {
         "without": prep.evaluate(None, axes),
         "initial": prep.evaluate(prep.initial, axes),
@@ -499,6 +502,10 @@ def design(
         "steady_state": steady_state_figures(metrics["optimized"], metrics["without"], axes),
         "time_domain": None if td is None else td.to_dict(),
         "time_domain_candidates_pct": candidates,
+        "initial": {  # the same two predictions for the initial filters (Table I's middle row)
+            "steady_state": steady_state_figures(metrics["initial"], metrics["without"], axes),
+            "time_domain": None if td_initial is None else td_initial.to_dict(),
+        },
         "scaling": {"method": config.scaling, "w": dict(zip(axes, prep.w.tolist(), strict=True))},
         "grid": {
             "f_min_hz": float(spectra.freq_hz[0]),
