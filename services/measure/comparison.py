@@ -15,9 +15,10 @@ from stagehil.design.metrics import rms_over_regions
 from stagehil.spectra import Spectra
 
 
-def compare(design: dict, measured: Spectra) -> dict:
+def compare(design: dict, measured: Spectra, which: str = "optimized") -> dict:
     """``{"measured", "time_domain", "steady_state"}`` figures (each ``{"figure_pct",
-    "per_axis_pct"}`` or None) of ``measured`` (the filtered scan's spectra) against ``design``;
+    "per_axis_pct"}`` or None) of ``measured`` (the scan's spectra with the design's ``which``
+    filters, ``optimized`` or ``initial``) against ``design``'s predictions for them;
     ``{"error": reason}`` when they cannot be compared (no prediction, another grid or axes)."""
     pred = design.get("prediction")
     axes = design.get("axes") or []
@@ -47,10 +48,11 @@ def compare(design: dict, measured: Spectra) -> dict:
         "figure_pct": overall,
         "per_axis_pct": {a: 100.0 * float(r1 / r0) for a, r1, r0 in zip(axes, rms1, rms0, strict=True)},
     }
+    predicted = pred if which == "optimized" else (pred.get(which) or {})
     return {
         "measured": measured_fig,
-        "time_domain": _figure(pred.get("time_domain")),
-        "steady_state": _figure(pred.get("steady_state")),
+        "time_domain": _figure(predicted.get("time_domain")),
+        "steady_state": _figure(predicted.get("steady_state")),
     }
 
 
