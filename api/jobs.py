@@ -86,6 +86,7 @@ def run_design_job(
     from stagehil.design.config import ConfigError, config_from_dict
     from stagehil.design.engine import design
     from stagehil.design.inputs import check_inputs
+    from stagehil.design.timedomain import load_scan_record
     from stagehil.provenance import design_provenance
 
     store = Store(data_dir)
@@ -109,7 +110,8 @@ def run_design_job(
             for path, source in [*frds, spectra]:  # a measured dataset's file must match its sidecar
                 _renamed(check_sidecar, path, source)
             check_inputs(frd_objs, spec, cfg)  # the bounds stagehil design checks before it runs
-            result = design(frd_objs, spec, cfg, progress=progress)
+            record = load_scan_record(Path(spectra[0]))  # the time-domain prediction, as stagehil design
+            result = design(frd_objs, spec, cfg, progress=progress, record=record)
         except JobCancelledError:
             store.finish_job(job_id, "cancelled", error="cancelled by request")
             return "cancelled"

@@ -82,6 +82,9 @@ class DesignSectionIn(BaseModel):
     v_s: float | None = None
     v_u: float | None = None
     scaling: Literal["rms", "mean"] | None = None
+    hf_gain_max: float | None = Field(None, description="|F_k(jw)| <= hf_gain_max above hf_from_hz")
+    hf_from_hz: float | None = None
+    solver: str | None = Field(None, description='"working-set" (default) or "cvxpy:<SOLVER>"')
 
 
 class AxisSectionIn(BaseModel):
@@ -216,12 +219,13 @@ class FrdMeasurementIn(BaseModel):
 
 
 class SpectraMeasurementIn(BaseModel):
-    """Measure the error spectra of an 8-region scan, with ``design``'s optimized filters installed
-    first, or with none."""
+    """Measure the error spectra of an 8-region scan, with ``design``'s ``which`` filters (default
+    the optimized ones) installed first, or with none."""
 
     model_config = ConfigDict(extra="forbid")
     kind: Literal["spectra"]
     design: DesignId | None = None
+    which: Literal["initial", "optimized"] = "optimized"
 
 
 MeasurementIn = Annotated[FrdMeasurementIn | SpectraMeasurementIn, Field(discriminator="kind")]

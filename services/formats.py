@@ -95,3 +95,28 @@ def read_design(data: Any, which: str = "optimized") -> FilterBank:
     if cert.verdict != "stable":
         raise UncertifiedBankError(which, cert.verdict, cert.reason)
     return design_bank(data, which)
+
+
+def with_bank_installed(data: Any, which: str) -> dict:
+    """A design result whose ``optimized`` slots hold bank ``which`` (its filters, certificate,
+    metrics and predictions): the stage installs a result's optimized bank, so this is how the
+    initial filters of a design are deployed and scanned. ``which = "optimized"`` returns ``data``."""
+    result = check_design(data)
+    if which == "optimized":
+        return result
+    if which not in BANKS:
+        raise DesignFormatError(f"unknown bank {which!r}; use one of {BANKS}")
+    out = dict(result)
+    for key in ("filters", "stability", "metrics"):
+        if isinstance(result.get(key), dict) and which in result[key]:
+            out[key] = {**result[key], "optimized": result[key][which]}
+    pred = result.get("prediction")
+    if isinstance(pred, dict):
+        mine = pred.get(which) if isinstance(pred.get(which), dict) else {}
+        out["prediction"] = {
+            **{k: v for k, v in pred.items() if k not in BANKS},
+            "steady_state": mine.get("steady_state"),
+            "time_domain": mine.get("time_domain"),
+            "time_domain_candidates_pct": None,
+        }
+    return out

@@ -116,3 +116,12 @@ def test_api_serve_refuses_bad_settings_with_exit_code_2(tmp_path):
         timeout=60,
     )
     assert res.returncode == 2 and res.stderr.startswith("stagehil api serve: error: --workers: "), res.stderr
+
+
+def test_the_api_design_section_has_every_design_toml_key():
+    """The REST config schema and design.toml accept the same keys (one cannot drift from the other)."""
+    from stagehil.api.schemas import AxisSectionIn, DesignSectionIn
+    from stagehil.design import config
+
+    assert set(DesignSectionIn.model_fields) == set(config._DESIGN_KEYS)
+    assert set(AxisSectionIn.model_fields) == set(config._AXIS_KEYS)

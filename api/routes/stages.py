@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi import Path as PathParam
-from stagehil import bus
+from stagehil import bus, formats
 from stagehil.api import stages as zstages
 from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
 from stagehil.api.routes.designs import certified_result
@@ -90,12 +90,13 @@ def list_stages(svc: ServiceDep) -> list[StageOut]:
 def measure(stage_id: StageIdPath, body: MeasurementIn, svc: ServiceDep) -> MeasurementJobOut:
     _stage_key(stage_id)
     design_id = getattr(body, "design", None)
+    which = getattr(body, "which", "optimized")
     design = None
-    if design_id is not None:
-        design = certified_result(svc, design_id, "optimized")  # the stage installs the optimized bank
+    if design_id is not None:  # the stage installs a result's optimized slot: put bank `which` there
+        design = formats.with_bank_installed(certified_result(svc, design_id, which), which)
     _require_alive(svc, stage_id)
     job_id = new_id("measurement")
-    request = {"kind": body.kind, "design": design_id}
+    request = {"kind": body.kind, "design": design_id, "which": which if design_id else None}
     svc.store.add_job(job_id, "measurement", request, stage=stage_id)
     svc.measurements.submit(job_id, stage_id, body.kind, design)
     job = svc.store.get_job(job_id, "measurement")
@@ -156,14 +157,7 @@ def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> Deployment
     if isinstance(body, ClearIn):
         payload: dict = {"clear": True}
     else:
-        result = certified_result(svc, body.design, body.which)
-        payload = result
-        if body.which == "initial":
-            payload = {
-                **result,
-                "filters": {**result["filters"], "optimized": result["filters"]["initial"]},
-                "stability": {**result["stability"], "optimized": result["stability"]["initial"]},
-            }
+        payload = formats.with_bank_installed(certified_result(svc, body.design, body.which), body.which)
         if body.force:
             payload = {**payload, "force": True}
     _require_alive(svc, stage_id)
