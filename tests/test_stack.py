@@ -160,3 +160,12 @@ def _alive(pid: int) -> bool:
         return False
     stat = Path(f"/proc/{pid}/stat")
     return not (stat.exists() and stat.read_text().split()[2] == "Z")
+
+
+def test_the_demo_design_config_is_the_shipped_example():
+    """The packaged demo configuration and examples/stage/design.toml (the README session) agree."""
+    import tomllib
+
+    from stagehil.stack.demo import design_config
+
+    assert design_config() == tomllib.loads((ROOT / "examples" / "stage" / "design.toml").read_text())

@@ -329,9 +329,12 @@ def test_bad_report_and_record_input_is_refused(tmp_path, capsys, example):
     os.symlink(tmp_path / "elsewhere", tmp_path / "link")
     assert main(["report", "--design", str(tmp_path / "bad.json"), "--out", str(tmp_path / "link")]) == 2
     assert "is a symbolic link" in capsys.readouterr().err
-    (tmp_path / "old.rrd").write_bytes(b"kept")
-    assert main(["viz", "record", "--stage", "s1", "--out", str(tmp_path / "old.rrd")]) == 2
-    assert "exists; a recording is never overwritten" in capsys.readouterr().err
+    from stagehil.viz.cli import next_free_recording
+
+    (tmp_path / "old.rrd").write_bytes(b"kept")  # a restarted recorder never overwrites: next free name
+    (tmp_path / "old-2.rrd").write_bytes(b"kept too")
+    assert next_free_recording(tmp_path / "old.rrd") == tmp_path / "old-3.rrd"
+    assert next_free_recording(tmp_path / "new.rrd") == tmp_path / "new.rrd"
     assert (tmp_path / "old.rrd").read_bytes() == b"kept"
     assert main(["viz", "record", "--stage", "s1", "--out", str(tmp_path / "run.txt")]) == 2
     assert "a recording is written as .rrd" in capsys.readouterr().err

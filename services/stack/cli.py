@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import time
 from pathlib import Path
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
@@ -96,6 +98,57 @@ def _cmd_up(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    """0 only if every stage's optimized filters were certified, installed and measured; 1 a step
+    failed (the message says which); 2 bad arguments."""
+    from stagehil.stack import demo
+    from stagehil.stack.supervisor import Stack, free_port
+
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    stack = None
+    url = args.api
+    t0 = time.monotonic()
+    try:
+        if url is None:
+            print(f"stagehil demo: starting an embedded stack in {out / 'stack'}", flush=True)
+            stack = Stack(
+                args.stages, out / "stack", api_port=free_port(), report=lambda m: print(f"stagehil up: {m}")
+            )
+            stack.start()
+            url = stack.api_url
+        print(f"stagehil demo: REST service {url}", flush=True)
+        api = demo.Api(url, token=os.environ.get("STAGEHIL_API_TOKEN"))
+        try:
+            with demo.rich_steps() as step:
+                results, runs = demo.run(api, args.stages, out, step, robust=args.robust)
+        finally:
+            api.close()
+        summary = {}
+        for result, group in zip(results, demo.design_groups(args.stages, args.robust), strict=True):
+            for s in group:
+                run = runs[s]
+                print()
+                print(demo.format_table(result, run))
+                for which in ("initial", "optimized"):
+                    cert = result["stability"][which]
+                    print(f"certificate ({which}): {cert['verdict']} - {cert['reason']}")
+                paths = demo.write_report(result, run, out / s / "report")
+                recording = stack.recordings()[s] if stack is not None else None
+                print(f"report: {paths['md']} (and {paths['rrd']})")
+                if recording is not None:
+                    print(f"recording: {recording}")
+                summary[s] = demo.summary(result, run, paths, recording)
+        (out / "summary.json").write_text(demo.dumps(summary))
+    except (demo.DemoError, RuntimeError, ValueError, OSError) as exc:
+        return _error("demo", exc, 1)
+    finally:
+        if stack is not None:
+            stack.stop()
+    print(f"\nstagehil demo: done in {time.monotonic() - t0:.0f} s; results in {out}")
+    return 0
+
+
 def _cmd_compose(args: argparse.Namespace) -> int:
     """Print ``compose.yaml`` for the stages, or check a file against it (0 same, 1 differs)."""
     try:
@@ -163,6 +216,19 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     up.add_argument("--no-viz", action="store_true", help="no live rerun recorders")
     up.set_defaults(func=_cmd_up)
+
+    demo = sub.add_parser(
+        "demo", help="the whole experiment over REST: measure, design, deploy, measure again"
+    )
+    demo.add_argument("--api", default=None, help="URL of a running REST service (default: start a stack)")
+    demo.add_argument(
+        "--stages", type=_stage_list, default=("s1",), help="comma-separated stage ids (default s1)"
+    )
+    demo.add_argument(
+        "--robust", action="store_true", help="one design from every stage's FRD, on every stage"
+    )
+    demo.add_argument("--out", type=Path, default=Path("stagehil-demo"), help="results directory")
+    demo.set_defaults(func=_cmd_demo)
 
     compose = sub.add_parser("compose", help="print compose.yaml for several hosts, or --check a file")
     compose.add_argument("--stages", type=_stage_list, default=("s1", "s2"), help="comma-separated stage ids")

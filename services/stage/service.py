@@ -319,7 +319,7 @@ class StageService:
             out.append(f"the design was made for axes {axes}, this stage has {list(AXES)}")
         provenance = request.get("provenance")
         stages = provenance.get("stages") if isinstance(provenance, dict) else None
-        if isinstance(stages, list) and stages and stages != [self.stage_id]:
+        if isinstance(stages, list) and stages and self.stage_id not in stages:  # robust: one of several
             names = ", ".join(str(s) for s in stages)
             out.append(f"the design was made from data of stage {names}, this is stage {self.stage_id}")
         return out

@@ -131,6 +131,15 @@ def run_report(
     return 0
 
 
+def next_free_recording(out: Path) -> Path:
+    """``out`` if nothing is there, else ``<stem>-2.rrd``, ``<stem>-3.rrd``, ... (the first free)."""
+    k, path = 1, out
+    while path.is_symlink() or path.exists():
+        k += 1
+        path = out.with_name(f"{out.stem}-{k}{out.suffix}")
+    return path
+
+
 def run_record(
     stage: str,
     out: Path,
@@ -149,8 +158,14 @@ def run_record(
     cmd = "viz record"
     if out.suffix != ".rrd":
         return _error(cmd, f"--out {out}: a recording is written as .rrd", 2)
-    if out.is_symlink() or out.exists():
-        return _error(cmd, f"--out {out}: exists; a recording is never overwritten", 2)
+    if out.parent.is_symlink():
+        return _error(cmd, f"--out {out}: its directory is a symbolic link; refusing to write through it", 2)
+    if not out.parent.exists():  # a fresh data volume: the recordings directory is ours to make
+        try:
+            out.parent.mkdir(parents=True)
+        except OSError as exc:
+            return _error(cmd, f"--out {out}: cannot create its directory ({exc.strerror or exc})", 2)
+    out = next_free_recording(out)  # a restarted recorder never overwrites the previous recording
     problem = unwritable_reason(out)
     if problem:
         return _error(cmd, f"--out {out}: {problem}", 2)
