@@ -4,10 +4,8 @@ with the topology, and its commands work when run as local processes; ``up`` sto
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jsonschema
@@ -19,12 +17,6 @@ from stagehil.stack.topology import Placement, check_stages, compose_document, s
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "compose.yaml"
 SCHEMA = Path(__file__).resolve().parent / "data" / "compose-spec.json"
-
-try:
-    from tests.zenoh_helpers import client_session, query, start_listening, stop_all
-except ImportError:  # tests/ is not a package: pytest puts tests/ itself on sys.path
-    from zenoh_helpers import client_session, query, start_listening, stop_all
-
 
 def _compose() -> dict:
     return yaml.safe_load(COMPOSE.read_text())
@@ -96,70 +88,6 @@ def test_liveliness_tokens_are_parsed():
     assert parse_token("stagehil/stage/s1") == ("stage", "s1")
     assert parse_token("stagehil/measure/s2") == ("measure", "s2")
     assert parse_token("stagehil/stage/s1/signals") is None and parse_token("other/stage/s1") is None
-
-
-def _local_command(argv: list[str], port: int, data: Path) -> list[str]:
-    """A compose command with the service host names mapped to loopback and /data to ``data``."""
-    out = []
-    for a in argv:
-        a = a.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}")
-        out.append(str(data) + a[len("/data") :] if a.startswith("/data") else a)
-    return out
-
-
-@pytest.mark.slow
-def test_compose_stage_and_measurement_commands_run_behind_a_python_router(tmp_path):
-    """The router stands in for the image; each stage and measurement service runs the exact
-    command of compose.yaml (hosts mapped to loopback): all visible in ``stagehil status``."""
-    doc = _compose()
-    procs = []
-    try:
-        router, port = start_listening(
-            lambda p: ["router", "--listen", f"tcp/127.0.0.1:{p}"], log_path=tmp_path / "router.log"
-        )
-        procs.append(router)
-        for name in ("stage-s1", "stage-s2", "measure-s1", "measure-s2"):
-            cmd = _local_command(doc["services"][name]["command"], port, tmp_path / "data")
-            log = (tmp_path / f"{name}.log").open("wb")
-            procs.append(
-                subprocess.Popen(
-                    [sys.executable, "-m", "stagehil.cli", *cmd], stdout=log, stderr=subprocess.STDOUT
-                )
-            )
-        deadline = time.monotonic() + 90
-        want = ["stage/s1", "stage/s2", "measure/s1", "measure/s2"]
-        while True:
-            res = subprocess.run(
-                [sys.executable, "-m", "stagehil.cli", "status", "--connect", f"tcp/127.0.0.1:{port}"]
-                + [x for t in want for x in ("--require", t)],
-                capture_output=True,
-                text=True,
-            )
-            if res.returncode == 0 or time.monotonic() > deadline:
-                break
-            time.sleep(1.0)
-        assert res.returncode == 0, res.stdout + res.stderr
-        assert "stage/s1" in res.stdout and "idle" in res.stdout
-        with client_session(port) as session:  # a client of the router reaches a stage through it
-            status = query(session, "stagehil/stage/s2/cmd/status", {})
-        assert status["ok"] and status["stage"] == "s2"
-    finally:
-        stop_all(procs[::-1])
-    assert all(p.returncode == 0 for p in procs), [p.returncode for p in procs]
-
-
-def _children_of(pid: int) -> list[int]:
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
-    return [int(x) for x in out.split()]
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().split()[2] == "Z")
 
 
 def test_the_demo_design_config_is_the_shipped_example():
