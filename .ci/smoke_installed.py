@@ -2,7 +2,8 @@
 
 Checks: ``import stagehil`` resolves to site-packages; no top-level ``services``/``api`` installed;
 ``stagehil fmu build`` works from the installed package data; a 1 s ``stagehil stage run`` answers a
-status query over Zenoh and exits 0 on SIGTERM; the README's main command runs.
+status query over Zenoh and exits 0 on SIGTERM; the offline example design and the README's main
+command (``stagehil demo``, an embedded stack and the whole experiment over REST) run.
 Usage: python smoke_installed.py  (with the venv's python; the cwd must be outside the checkout)
 """
 
@@ -98,7 +99,13 @@ def main() -> int:
     result = json.loads((work / "example" / "result.json").read_text())
     assert result["stability"]["optimized"]["verdict"] == "stable", result["stability"]
     verdict = result["stability"]["optimized"]["verdict"]
-    step(f"README main command: {result['status']}, optimized filters {verdict}")
+    step(f"offline example design: {result['status']}, optimized filters {verdict}")
+    res = subprocess.run([exe, "demo", "--out", "demo"], env=env, cwd=work, capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    summary = json.loads((work / "demo" / "summary.json").read_text())["s1"]
+    figure = summary["table"]["optimized"]["measured_pct"]
+    verdict = summary["certificates"]["optimized"]
+    step(f"README main command (stagehil demo): optimized filters {verdict}, measured {figure:.1f} %")
     shutil.rmtree(work, ignore_errors=True)
     return 0
 
