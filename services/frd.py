@@ -143,9 +143,10 @@ class FRD:
 
     # --- files -------------------------------------------------------------------------------
 
-    def save(self, path: Path | str) -> str:
-        """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically; returns the file's sha256."""
-        return save_container(path, LAYOUT, self.freq_hz, self.response, self.outputs, self.inputs)
+    def save(self, path: Path | str, extra: dict[str, np.ndarray] | None = None) -> str:
+        """Write to ``.npz``, ``.mat`` or ``.csv`` (by suffix), atomically; returns the file's sha256.
+        ``extra`` arrays (``.npz`` only) are stored beside, e.g. a measured FRD's ``std``."""
+        return save_container(path, LAYOUT, self.freq_hz, self.response, self.outputs, self.inputs, extra)
 
     @classmethod
     def load(cls, path: Path | str) -> FRD:

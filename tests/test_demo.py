@@ -137,8 +137,25 @@ def test_up_stops_every_child_on_sigterm(tmp_path):
                 break
         assert any("ready" in x for x in lines), "".join(lines)
         assert any(f"http://127.0.0.1:{port}" in x for x in lines)
+        viz = [c for c in _processes_mentioning(str(data)) if " viz record " in c]
+        assert len(viz) == 1, viz
+        viz_pid = next(
+            p
+            for p in _descendants(proc.pid)
+            if " viz record " in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        )
+        os.kill(viz_pid, signal.SIGKILL)  # a child that dies is reported and restarted once
+        while not any("restarting" in x for x in lines):
+            line = proc.stdout.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+        assert any("viz-s1 died (exit code -9)" in x for x in lines), "".join(lines)
+        for _ in range(100):
+            if len([c for c in _processes_mentioning(str(data)) if " viz record " in c]) == 1:
+                break
+            time.sleep(0.1)
         children = _descendants(proc.pid)
-        assert len(children) >= 5, children  # router, stage, measurement, api (+ workers), viz
+        assert viz_pid not in children and len(children) >= 5, children  # router, stage, measure, api, viz
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=15) == 0

@@ -292,3 +292,19 @@ def test_errors_name_the_problem():
     u = specs[0].signal()
     with pytest.raises(ValueError, match=r"ill-conditioned at 2 Hz \(line 0"):
         estimate_frd([(u, u)] * 3, same, AX)
+
+
+def test_an_frd_dataset_keeps_its_per_line_standard_error(tmp_path):
+    """The measured FRD's ``std`` is stored beside ``response`` (so the report can draw the
+    uncertainty band), the FRD still loads as before, and the report's reader finds it."""
+    from stagehil.frd import FRD
+    from stagehil.measure.campaign import write_dataset
+    from stagehil.viz.cli import read_frd_std
+
+    freq = np.array([1.0, 2.0, 5.0])
+    resp = np.tile(np.eye(2, dtype=complex), (3, 1, 1)) * (1.0 + 0.5j)
+    std = np.full((3, 2, 2), 1e-3)
+    frd = FRD(freq, resp, ("x", "z"), ("x", "z"))
+    path = write_dataset(tmp_path, "frd", frd, {"kind": "frd"}, extra={"std": std})
+    assert FRD.load(path) == frd
+    np.testing.assert_array_equal(read_frd_std(path, resp.shape), std)

@@ -188,7 +188,10 @@ def measure_dataset(
         raise ValueError(f"measurement kind must be 'frd' or 'spectra', got {kind!r}")
     try:
         record = getattr(result, "record", None)  # spectra: the scan's error record (scan_* arrays)
-        path = write_dataset(directory, name, data, result.sidecar(client.stage_id), record)
+        extra = None
+        if kind == "frd" and np.all(np.isfinite(result.estimate.std)):  # the per-line standard error
+            extra = {"std": result.estimate.std}
+        path = write_dataset(directory, name, data, result.sidecar(client.stage_id), record, extra)
     except (OSError, ValueError) as exc:
         raise DatasetWriteError(f"could not write the dataset {name!r} in {directory}: {exc}") from exc
     return path, result
@@ -199,13 +202,18 @@ class DatasetWriteError(RuntimeError):
 
 
 def write_dataset(
-    directory: Path, name: str, obj: FRD | Spectra, sidecar: dict, record: ScanRecord | None = None
+    directory: Path,
+    name: str,
+    obj: FRD | Spectra,
+    sidecar: dict,
+    record: ScanRecord | None = None,
+    extra: dict[str, np.ndarray] | None = None,
 ) -> Path:
     """Publish ``<directory>/<name>.npz`` (with a spectra's scan ``record``, if given: the ``scan_*``
-    arrays) and its ``.json`` sidecar (``stagehil.dataset``: the npz first, then the sidecar carrying
-    its sha256); returns the npz path."""
-    extra = record.to_arrays() if record is not None else None
-    return publish_dataset(directory, name, obj, sidecar, extra)
+    arrays, and any ``extra`` arrays, e.g. an FRD's ``std``) and its ``.json`` sidecar
+    (``stagehil.dataset``: the npz first, then the sidecar carrying its sha256); returns the npz path."""
+    arrays = {**(record.to_arrays() if record is not None else {}), **(extra or {})}
+    return publish_dataset(directory, name, obj, sidecar, arrays or None)
 
 
 def load_sidecar(path: Path) -> dict:

@@ -23,7 +23,7 @@ def _error(command: str, message: object, code: int) -> int:
     return code
 
 
-def _frd_std(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
+def read_frd_std(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
     """The optional per-line standard error ``std`` (n_f, n_y, n_u) stored beside ``response`` in an
     FRD ``.npz``; None if the file has none."""
     if path.suffix.lower() != ".npz":
@@ -105,7 +105,7 @@ def run_report(
             fields = DesignConfig.__dataclass_fields__
             v_s, v_u, scaling = fields["v_s"].default, fields["v_u"].default, fields["scaling"].default
         frd = FRD.load(frd_path) if frd_path is not None else None
-        std = _frd_std(Path(frd_path), frd.response.shape) if frd is not None else None
+        std = read_frd_std(Path(frd_path), frd.response.shape) if frd is not None else None
         exact = None
         if stage_rate_hz is not None:
             if frd is None:
