@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from stagehil.cli import main
 
@@ -148,7 +149,7 @@ def test_serve_refuses_an_unusable_data_directory(capsys, tmp_path):
 
 class _FakeResult:
     def __init__(self, frd, sidecar: dict) -> None:
-        self.estimate = type("Estimate", (), {"frd": frd})()
+        self.estimate = type("Estimate", (), {"frd": frd, "std": np.zeros(frd.response.shape)})()
         self.stage_s, self.wall_s, self._sidecar = 1.0, 0.5, sidecar
 
     def sidecar(self, stage: str) -> dict:

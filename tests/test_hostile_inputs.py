@@ -487,7 +487,7 @@ def test_bad_dataset_names_are_refused_clearly(name, fragment):
 
 class _Result:
     def __init__(self, frd) -> None:
-        self.estimate = type("Estimate", (), {"frd": frd})()
+        self.estimate = type("Estimate", (), {"frd": frd, "std": np.zeros(frd.response.shape)})()
         self.stage_s, self.wall_s = 1.0, 0.5
 
     def sidecar(self, stage: str) -> dict:
