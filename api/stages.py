@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from stagehil import bus
+from stagehil.stack.status import parse_token
 
 STAGE_TOKENS = "stagehil/stage/*"
 MEASURE_TOKENS = "stagehil/measure/*"
@@ -17,10 +18,8 @@ def alive(session, pattern: str, timeout_s: float) -> list[str]:
     """The ids of the liveliness tokens matching ``pattern`` (``stagehil/<role>/*``), sorted."""
     ids = set()
     for reply in session.liveliness().get(pattern, timeout=timeout_s):
-        if reply.ok is not None:
-            parts = str(reply.ok.key_expr).split("/")
-            if len(parts) == 3:
-                ids.add(parts[2])
+        if reply.ok is not None and (parsed := parse_token(str(reply.ok.key_expr))) is not None:
+            ids.add(parsed[1])
     return sorted(ids)
 
 

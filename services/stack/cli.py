@@ -9,12 +9,9 @@ import sys
 import time
 from pathlib import Path
 
+from stagehil.cli import _error
+
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
-
-
-def _error(command: str, message: object, code: int) -> int:
-    print(f"stagehil {command}: error: {message}", file=sys.stderr)
-    return code
 
 
 def _stage_list(text: str) -> tuple[str, ...]:
@@ -101,6 +98,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     """0 only if every stage's optimized filters were certified, installed and measured; 1 a step
     failed (the message says which); 2 bad arguments."""
+    from stagehil.safefile import write_json_atomic
     from stagehil.stack import demo
     from stagehil.stack.supervisor import Stack, free_port
 
@@ -139,7 +137,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 if recording is not None:
                     print(f"recording: {recording}")
                 summary[s] = demo.summary(result, run, paths, recording)
-        (out / "summary.json").write_text(demo.dumps(summary))
+        write_json_atomic(out / "summary.json", summary)
     except (demo.DemoError, RuntimeError, ValueError, OSError) as exc:
         return _error("demo", exc, 1)
     finally:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+from stagehil.safefile import write_atomic, write_json_atomic
 
 POLL_S = 0.25
 FRD_STAGE_S = 48.0  # six 8 s experiments (README, Measurement)
@@ -40,6 +41,7 @@ class StageRun:
     """What the demo measured on one stage: dataset ids, their local copies and comparisons."""
 
     stage: str
+    design_job: str | None = None  # the design job whose filters were scanned
     datasets: dict[str, str] = field(default_factory=dict)  # frd, without, initial, optimized -> id
     files: dict[str, Path] = field(default_factory=dict)
     comparison: dict[str, dict] = field(default_factory=dict)  # initial, optimized -> measured vs predicted
@@ -72,7 +74,7 @@ class Api:
         if r.status_code != 200:
             raise DemoError(f"GET {path}: HTTP {r.status_code}")
         dest.parent.mkdir(parents=True, exist_ok=True)
-        dest.write_bytes(r.content)
+        write_atomic(dest, r.content)
         return dest
 
     def close(self) -> None:
@@ -179,16 +181,14 @@ def run(
             lambda j: float((j.get("progress") or {}).get("iteration", 0)),
         )
         result = done["result"]
-        result["_job"] = job["id"]
         results.append(result)
-        (out / f"result-{'-'.join(group)}.json").write_text(
-            dumps({k: v for k, v in result.items() if k != "_job"})
-        )
+        write_json_atomic(out / f"result-{'-'.join(group)}.json", result)
         cert = result["stability"]["optimized"]
         if cert["verdict"] != "stable":
             why = f"certificate {cert['verdict']} ({cert['reason']})"
             raise DemoError(f"the optimized filters of {name}: {why}")
         for s in group:
+            runs[s].design_job = job["id"]
             for which in ("initial", "optimized"):
                 meta = measure(
                     api,
@@ -222,7 +222,7 @@ def summary(result: dict, run: StageRun, report: dict[str, Path], recording: Pat
         for name, rms, meas, td, ss in table_rows(result, run)
     }
     return {
-        "design_job": result.get("_job"),
+        "design_job": run.design_job,
         "datasets": run.datasets,
         "table": rows,
         "certificates": {w: result["stability"][w]["verdict"] for w in ("initial", "optimized")},
@@ -287,20 +287,12 @@ def write_report(result: dict, run: StageRun, out_dir: Path) -> dict[str, Path]:
 
     axes = tuple(result["axes"])
     inputs = ReportInputs(
-        result={k: v for k, v in result.items() if k != "_job"},
+        result=result,
         frd=FRD.load(run.files["frd"]).select(axes),
         spectra=Spectra.load(run.files["without"]).select(axes),
         after=Spectra.load(run.files["optimized"]).select(axes),
     )
     return write(out_dir, inputs)
-
-
-def dumps(obj) -> str:
-    import json
-
-    from stagehil.datafile import json_safe
-
-    return json.dumps(json_safe(obj), indent=2)
 
 
 @contextmanager

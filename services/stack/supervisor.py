@@ -25,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from stagehil import bus
 from stagehil.safefile import open_append
 from stagehil.stack.topology import Placement, Service, recording_path, services
 
@@ -123,10 +124,17 @@ class Stack:
         them. Raises RuntimeError (after stopping what was started) if one does not come up."""
         self.logs.mkdir(parents=True, exist_ok=True)
         (self.data_dir / "recordings").mkdir(parents=True, exist_ok=True)
+        import zenoh
+
+        router, *services_ = self.children
         try:
-            for child in self.children:
-                self._spawn(child)
-                self._wait_ready(child, ready_timeout_s)
+            self._spawn(router)
+            self._wait_ready(router, ready_timeout_s)
+            # one client session of the router watches the services' liveliness tokens appear
+            with zenoh.open(bus.zenoh_config("client", connect=[self.router])) as session:
+                for child in services_:
+                    self._spawn(child)
+                    self._wait_ready(child, ready_timeout_s, session)
         except BaseException:
             self.stop()
             raise
@@ -146,7 +154,7 @@ class Stack:
                 env={**os.environ, "PYTHONUNBUFFERED": "1"},
             )
 
-    def _wait_ready(self, child: Child, timeout_s: float) -> None:
+    def _wait_ready(self, child: Child, timeout_s: float, session=None) -> None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             assert child.proc is not None
@@ -155,14 +163,14 @@ class Stack:
                 code = child.proc.returncode
                 name = child.service.name
                 raise RuntimeError(f"{name} exited with code {code} while starting:\n    {tail}")
-            if self._is_ready(child):
+            if self._is_ready(child, session):
                 return
             time.sleep(0.2)
         raise RuntimeError(
             f"{child.service.name} was not ready within {timeout_s:.0f} s (log: {child.log_path})"
         )
 
-    def _is_ready(self, child: Child) -> bool:
+    def _is_ready(self, child: Child, session) -> bool:
         svc = child.service
         if svc.role == "router":
             with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", self.router_port), 0.2):
@@ -175,15 +183,9 @@ class Stack:
             except OSError:
                 return False
         if svc.role in ("stage", "measure"):
-            return self._token_visible(f"stagehil/{svc.role}/{svc.stage}")
-        return True  # viz: running is ready
-
-    def _token_visible(self, key: str) -> bool:
-        import zenoh
-        from stagehil import bus
-
-        with zenoh.open(bus.zenoh_config("client", connect=[self.router])) as session:
+            key = bus.stage_key(svc.stage) if svc.role == "stage" else bus.measure_key(svc.stage)
             return any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0))
+        return True  # viz: running is ready
 
     def _watch(self) -> None:
         while not self._stopping.wait(0.5):
