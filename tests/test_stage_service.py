@@ -9,7 +9,8 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from stagehil import bus
+from certified_designs import model_design, scaled, with_added_axis
+from stagehil import bus, formats
 from stagehil.axes import AXES
 from stagehil.measure.client import StageClient, StageError
 from stagehil.stage.model import load_stage_params
@@ -168,6 +169,7 @@ def test_status_and_bad_requests(stage):
     assert "certificate is 'unstable'" in error and "winding 2" in error
     forged = {
         "format": "stagehil.design/1",
+        "axes": list(AXES),
         "stability": {"optimized": {"verdict": "stable"}},
         "filters": {
             "optimized": {
@@ -176,6 +178,9 @@ def test_status_and_bad_requests(stage):
             }
         },
     }
+    assert "its certificate records no 'axes'" in refused("filter", forged)  # no binding at all
+    # a forger who writes the binding itself (a digest is no signature): the stage's own check
+    forged = formats.bind_certificate(forged, "optimized", "sha256:" + "0" * 64)
     assert "exact model the loop is unstable" in refused("filter", forged)
     assert query(session, bus.stage_cmd_key("t1", "status"))["filter"] is None
 
@@ -243,35 +248,11 @@ def test_a_free_running_stage_waits_for_a_slow_subscriber(stage):
     assert query(session, bus.stage_cmd_key("t1", "status"))["dropped"] == 0
 
 
-def _model_design(status_rate: float, K: float, zeta: float = 0.01) -> dict:
-    """A design result for this stage from its exact sampled model: stable resonant modes on z at
-    the floor-vibration lines, certified from the model's FRD (the stage then checks it again)."""
-    from stagehil.design.config import AxisConfig, DesignConfig
-    from stagehil.design.engine import initial_bank
-    from stagehil.design.stability import certify
-    from stagehil.frd import FRD
-    from stagehil.stage.controller import design_controller
-    from stagehil.stage.model import sampled_open_loop
-
-    params = load_stage_params()
-    freq = np.logspace(-1, np.log10(0.45 * status_rate), 3000)
-    G = sampled_open_loop(params, freq, status_rate, design_controller(params, status_rate))
-    frd = FRD(freq, G, AXES, AXES, source="model")
-    cfg = DesignConfig(axes={"z": AxisConfig((5.7, 12.4))}, K=K, zeta=zeta)
-    bank = initial_bank(frd, {"z": (5.7, 12.4)}, cfg)
-    cert = certify(freq, G, bank.response(freq, AXES), AXES)
-    return {
-        "format": "stagehil.design/1",
-        "filters": {"optimized": bank.to_json()},
-        "stability": {"optimized": cert.to_dict()},
-    }
-
-
 def test_a_certified_filter_changes_the_next_scan(stage):
     _, session, collector, _ = stage
     col = bus.COLUMNS.index("error.z")
     before, _ = _scan(session, collector, "scan-before")
-    design = _model_design(5000.0, K=3.0)
+    design = model_design(5000.0, K={"optimized": 3.0})
     assert design["stability"]["optimized"]["verdict"] == "stable"
     reply = query(session, bus.stage_cmd_key("t1", "filter"), design)
     assert reply["ok"], reply
@@ -288,15 +269,15 @@ def test_a_certified_filter_changes_the_next_scan(stage):
 
 def test_a_design_for_another_stage_or_axis_set_is_refused_unless_forced(stage):
     _, session, _, _ = stage
-    design = _model_design(5000.0, K=3.0)
-    elsewhere = {**design, "axes": list(AXES), "provenance": {"frd": [], "spectra": {}, "stages": ["s7"]}}
+    design = model_design(5000.0, K={"optimized": 3.0})
+    elsewhere = {**design, "provenance": {"frd": [], "spectra": {}, "stages": ["s7"]}}
     reply = query(session, bus.stage_cmd_key("t1", "filter"), elsewhere)
     assert reply == {
         "ok": False,
         "error": "filter refused: the design was made from data of stage s7, this is stage t1 "
         '(send it with "force": true to install it anyway)',
     }
-    two_axes = {**design, "axes": ["x", "y"]}
+    two_axes = model_design(5000.0, K={"optimized": 3.0}, axes=("x", "y"), resonances={"x": (5.7,)})
     reply = query(session, bus.stage_cmd_key("t1", "filter"), two_axes)
     assert reply["error"].startswith(
         "filter refused: the design was made for axes ['x', 'y'], this stage has"
@@ -307,10 +288,37 @@ def test_a_design_for_another_stage_or_axis_set_is_refused_unless_forced(stage):
     status = query(session, bus.stage_cmd_key("t1", "status"))
     assert status["design"]["provenance"]["stages"] == ["s7"]
     assert status["design"]["overridden"] == ["the design was made from data of stage s7, this is stage t1"]
-    mine = {**design, "axes": list(AXES), "provenance": {"frd": [], "spectra": {}, "stages": ["t1"]}}
+    mine = {**design, "provenance": {"frd": [], "spectra": {}, "stages": ["t1"]}}
     reply = query(session, bus.stage_cmd_key("t1", "filter"), mine)
     assert reply["ok"] and reply["design"]["forced"] is False and reply["design"]["overridden"] == []
     assert query(session, bus.stage_cmd_key("t1", "filter"), {"clear": True})["design"] is None
+
+
+def test_a_bank_that_is_not_the_one_its_certificate_certifies_is_refused(stage):
+    """Issue 12's forgeries of a genuine result: ``rho`` scaled x0.5, x2, x10 (stable on this stage
+    or not: the certificate does not cover them), and a bank added on an axis the design did not
+    certify (even forced). The untouched result, and its initial bank in the optimized slot, install."""
+    _, session, _, _ = stage
+    key = bus.stage_cmd_key("t1", "filter")
+    design = model_design(5000.0)
+    for factor in (0.5, 2.0, 10.0):
+        reply = query(session, key, scaled(design, "optimized", factor))
+        assert reply["ok"] is False, (factor, reply)
+        assert reply["error"].startswith(
+            "filter refused: the optimized filters are not the ones their certificate certifies: its digest"
+        ), reply
+    two_axes = model_design(5000.0, axes=("x", "y"), resonances={"x": (5.7,)})
+    reply = query(session, key, {**with_added_axis(two_axes, "optimized", "z"), "force": True})
+    assert (
+        reply["ok"] is False and "filters on axis 'z', which the certificate does not cover" in reply["error"]
+    )
+    assert query(session, bus.stage_cmd_key("t1", "status"))["filter"] is None  # nothing installed
+    reply = query(session, key, design)
+    assert reply["ok"], reply
+    assert reply["filter"] == design["filters"]["optimized"]
+    reply = query(session, key, formats.with_bank_installed(design, "initial"))
+    assert reply["ok"] and reply["filter"] == design["filters"]["initial"], reply
+    assert query(session, key, {"clear": True})["ok"]
 
 
 def test_sigterm_during_a_scan_stops_within_five_seconds(tmp_path):

@@ -200,6 +200,9 @@ def run_export(
     except InputLimitError as exc:
         print(f"stagehil filters export: error: {exc}", file=sys.stderr)
         return 2
+    except formats.CertificateMismatchError as exc:
+        print(f"{where}: {exc}; not exported", file=sys.stderr)
+        return 2
     except formats.UncertifiedBankError as exc:
         print(
             f"{where}: the {which} filters are certified {exc.verdict!r}, not 'stable'; not exported",

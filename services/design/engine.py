@@ -57,6 +57,7 @@ class DesignResult:
     # worst ratio of each constraint to its bound on the check grid, per bank ("initial" | "optimized")
     constraints: dict[str, dict] = field(default_factory=dict)
     prediction: dict | None = None  # "prediction" of result.json: steady-state and time-domain figures
+    frd_digest: str = ""  # formats.frd_digest of the FRDs the banks were certified on
 
     @property
     def ok(self) -> bool:
@@ -111,7 +112,8 @@ class DesignResult:
         }
 
     def to_json(self) -> dict:
-        return {
+        """``result.json``; each certificate bound to its bank (``formats.bind_certificate``)."""
+        out = {
             "format": RESULT_FORMAT,
             "status": self.ccp.status,
             "message": self.ccp.message,
@@ -130,6 +132,9 @@ class DesignResult:
             "prediction": self.prediction,
             "elapsed_s": self.elapsed_s,
         }
+        for which in self.stability:
+            out = formats.bind_certificate(out, which, self.frd_digest)
+        return out
 
 
 def _check_frds(frds: Sequence[FRD]) -> None:
@@ -524,4 +529,5 @@ def design(
         config,
         constraints,
         prediction,
+        formats.frd_digest(frds),
     )
