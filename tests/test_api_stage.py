@@ -2,7 +2,7 @@
 processes, Zenoh on loopback) and ``stagehil api serve`` connected to them. Over HTTP: list
 them, measure the FRD and the spectra, design, deploy the design to the stage, scan again and see
 the measured improvement; the stage's own refusal (an experiment running) and an uncertified
-design are refused with 409."""
+design are refused with 409; so is a result whose bank is not the one its certificate certifies."""
 
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ import httpx
 import numpy as np
 import pytest
 from api_helpers import read_events, start_api, stop_api, upload, wait_state
+from certified_designs import model_design, scaled, with_added_axis
+from stagehil.api.store import Store, new_id
 from stagehil.design.metrics import fro_integral, scaling
 from stagehil.examples import EXAMPLE_CONFIG, example_data
 from stagehil.filters import FilterBank
@@ -192,3 +194,84 @@ def test_measure_design_deploy_and_scan_again_through_the_api(tmp_path):
         if procs[2:]:
             stop_api(procs[2])
         stop_all(procs[:2][::-1])
+
+
+def _stored_design(store: Store, result: dict) -> str:
+    """A finished design job holding ``result`` in the service's catalog (as if edited there)."""
+    job_id = new_id("design")
+    request = {"frd": ["ds-0000000000000000"], "spectra": "ds-0000000000000001", "config": {}}
+    store.add_job(job_id, "design", request)
+    assert store.start_job(job_id)
+    assert store.finish_job(job_id, "done", result=result, engine_s=0.1)
+    return job_id
+
+
+def test_the_api_refuses_a_bank_its_certificate_does_not_certify(tmp_path):
+    """Issue 12's forgeries of a genuine result in the service's catalog: ``rho`` scaled x0.5, x2,
+    x10 and a bank added on an axis the design did not certify are refused with 409 by the deploy,
+    the filter export and a measurement, before the stage sees them; the untouched result and its
+    initial bank (through ``with_bank_installed``) are installed on a real stage."""
+    stage_id = "api2"
+    design = model_design(5000.0)
+    two_axes = model_design(5000.0, axes=("x", "y"), resonances={"x": (5.7,)})
+    store = Store(tmp_path / "data")
+    genuine = _stored_design(store, design)
+    forged = {
+        f"{which} x{factor}": (which, _stored_design(store, scaled(design, which, factor)))
+        for which in ("optimized", "initial")
+        for factor in (0.5, 2.0, 10.0)
+    }
+    added = _stored_design(store, with_added_axis(two_axes, "optimized", "z"))
+    store.close()
+    procs = []
+    try:
+        stage, p_stage = start_listening(
+            lambda p: ["stage", "run", "--id", stage_id, "--listen", f"tcp/127.0.0.1:{p}"],
+            tmp_path / "stage.log",
+        )
+        procs.append(stage)
+        api, port = start_api(
+            tmp_path / "data", tmp_path / "api.log", args=["--connect", f"tcp/127.0.0.1:{p_stage}"]
+        )
+        procs.append(api)
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
+            deadline = time.monotonic() + 60
+            while (
+                not {e["id"]: e for e in client.get("/stages").json()}.get(stage_id, {})
+                .get("stage", {})
+                .get("alive")
+            ):
+                assert time.monotonic() < deadline, "the stage is not listed alive"
+                time.sleep(0.3)
+            url = f"/stages/{stage_id}/filter"
+            for name, (which, job_id) in forged.items():
+                r = client.post(url, json={"design": job_id, "which": which, "force": True})
+                assert r.status_code == 409, (name, r.text)
+                assert (
+                    f"the {which} filters are not the ones their certificate certifies: its digest"
+                    in (r.json()["detail"])
+                ), name
+                r = client.get(f"/designs/{job_id}/filter", params={"which": which})
+                assert r.status_code == 409 and "not the ones their certificate" in r.json()["detail"], name
+                r = client.post(
+                    f"/stages/{stage_id}/measurements",
+                    json={"kind": "spectra", "design": job_id, "which": which},
+                )
+                assert r.status_code == 409 and "not the ones their certificate" in r.json()["detail"], name
+            r = client.post(url, json={"design": added, "which": "optimized", "force": True})
+            assert (
+                r.status_code == 409
+                and "filters on axis 'z', which the certificate does not cover" in (r.json()["detail"])
+            )
+            assert client.get(f"/stages/{stage_id}/deployments").json()["total"] == 0  # none reached it
+
+            for which in ("optimized", "initial"):
+                r = client.post(url, json={"design": genuine, "which": which})
+                assert r.status_code == 200, r.text
+                bank = FilterBank.from_json(design["filters"][which])
+                assert FilterBank.from_json(r.json()["filter"]) == bank
+            assert client.post(url, json={"clear": True}).status_code == 200
+    finally:
+        if procs[1:]:
+            stop_api(procs[1])
+        stop_all(procs[:1])
