@@ -71,8 +71,8 @@ def job_view(svc: Service, job_id: str, with_result: bool = True) -> DesignJobOu
 
 
 def certified_result(svc: Service, job_id: str, which: str) -> dict:
-    """The job's ``stagehil.design/1`` result if bank ``which`` is certified ``stable``
-    (``stagehil.formats.read_design``), else HTTPException 409 saying why."""
+    """The job's ``stagehil.design/1`` result if bank ``which`` is certified ``stable`` and its
+    certificate is bound to it (``stagehil.formats.read_design``), else HTTPException 409 saying why."""
     job = load_job(svc, job_id)
     result = job["result"]
     if result is None:
@@ -239,7 +239,10 @@ def cancel(job_id: DesignIdPath, svc: ServiceDep) -> DesignJobOut:
             "description": "the bank",
         },
         **error(404, "no such design job"),
-        **error(409, "no result yet, or the bank is not certified stable"),
+        **error(
+            409,
+            "no result yet, or the bank is not certified stable (or not the bank its certificate certifies)",
+        ),
     },
 )
 def export_filter(

@@ -83,7 +83,11 @@ def list_stages(svc: ServiceDep) -> list[StageOut]:
     summary="Measure an FRD or error spectra on a stage (the dataset lands in the catalog)",
     responses={
         **error(404, "the stage is not alive, or no such design job"),
-        **error(409, "the design has no result, or its optimized filters are not certified stable"),
+        **error(
+            409,
+            "the design has no result, or the chosen bank is not certified stable (or not the bank its "
+            "certificate certifies)",
+        ),
         **error(422, "invalid request"),
     },
 )
@@ -139,14 +143,20 @@ def get_measurement(stage_id: StageIdPath, job_id: JobIdPath, svc: ServiceDep) -
     response_model=DeploymentOut,
     summary="Install a design's bank on the stage (cmd/filter), or clear it",
     description=(
-        "Refused (409) unless the chosen bank's certificate is `stable`; a refusal by the stage itself "
-        "(an experiment running, its exact closed loop unstable, a failed FMU) is passed through verbatim "
-        "in `detail`. `which=initial` sends the design result with its initial bank and certificate in "
-        "the places of the optimized ones (the stage installs a result's optimized bank)."
+        "Refused (409) unless the chosen bank's certificate is `stable` and bound to that bank (its "
+        "`bank_digest`, see the README's certificate binding; `force` does not override it); a refusal "
+        "by the stage itself (an experiment running, its exact closed loop unstable, a failed FMU) is "
+        "passed through verbatim in `detail`. `which=initial` sends the design result with its initial "
+        "bank and certificate in the places of the optimized ones (the stage installs a result's "
+        "optimized bank)."
     ),
     responses={
         **error(404, "the stage is not alive, or no such design job"),
-        **error(409, "not certified stable, or refused by the stage (its message verbatim)"),
+        **error(
+            409,
+            "not certified stable, not the bank its certificate certifies, or refused by the stage "
+            "(its message verbatim)",
+        ),
         **error(503, "the stage did not answer"),
     },
 )
