@@ -9,7 +9,7 @@ design never certified.
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from stagehil import formats
@@ -70,3 +70,69 @@ def with_added_axis(result: dict, which: str, axis: str, resonance: dict | None 
     res = resonance or {"f_hz": 8.0, "zeta": 0.01, "rho1": 1.0, "rho2": 0.01}
     out["filters"][which]["axes"].setdefault(axis, []).append(dict(res))
     return out
+
+
+EXTRA_RESONANCE = {"f_hz": 9.9, "zeta": 0.02, "rho1": 0.1, "rho2": 0.0}
+
+
+def forgeries(result: dict) -> list[tuple[str, dict, str, str]]:
+    """Edits of a genuine, bound two-bank ``result`` that a reader must refuse: ``(name, forged,
+    which, fragment)``, ``which`` the bank read and ``fragment`` a part of the refusal's message.
+    Each leaves the verdict ``stable``: a reader that looks only at the verdict accepts them all."""
+    changed = "not the ones their certificate certifies: its digest differs"
+    unbound = "made by an older stagehil, or edited; re-run the design"
+    not_axes = "are not the axes its certificate covers"
+    out: list[tuple[str, dict, str, str]] = []
+    for which in ("initial", "optimized"):
+        other = "optimized" if which == "initial" else "initial"
+
+        def edited(name: str, fragment: str, edit: Callable[[dict, dict, list], None], which=which) -> None:
+            """``edit(forged, its certificate, the resonances of its first filtered axis)``."""
+            forged = copy.deepcopy(result)
+            bank = forged["filters"][which]["axes"]
+            first = next(res for res in bank.values() if res)
+            edit(forged, forged["stability"][which], first)
+            out.append((f"{which}: {name}", forged, which, fragment))
+
+        for factor in (0.5, 0.9, 1.0000001, 2.0, 10.0, 20.0, -1.0):
+            out.append((f"{which}: rho x{factor}", scaled(result, which, factor), which, changed))
+        for key in ("f_hz", "zeta", "rho1", "rho2"):
+            edited(f"one ulp of {key}", changed, lambda d, c, res, k=key: res[0].update({k: _ulp(res[0][k])}))
+        for axis in (a for a in AXES if a not in result["axes"]):
+            out.append(
+                (f"{which}: bank on {axis}", with_added_axis(result, which, axis), which, f"axis {axis!r}")
+            )
+        edited("an extra resonance", changed, lambda d, c, res: res.append(dict(EXTRA_RESONANCE)))
+        edited("a resonance removed", changed, lambda d, c, res: res.pop())
+        edited("resonances reversed", changed, lambda d, c, res: res.reverse())  # the same sum, other JSON
+        edited(
+            "the other bank's filters",
+            changed,
+            lambda d, c, res, w=which, o=other: _put(d["filters"], w, d["filters"][o]),
+        )
+        edited(
+            "the other bank's certificate",
+            changed,
+            lambda d, c, res, w=which, o=other: _put(d["stability"], w, d["stability"][o]),
+        )
+        for key in ("bank_digest", "frd_digest", "axes"):
+            edited(f"no {key}", unbound, lambda d, c, res, k=key: c.pop(k))
+        edited(
+            "bank_digest of all zeros", changed, lambda d, c, res: c.update(bank_digest="sha256:" + "0" * 64)
+        )
+        edited(
+            "frd_digest of other data",
+            "different FRD data",
+            lambda d, c, res: c.update(frd_digest="sha256:" + "1" * 64),
+        )
+        edited("result axes reversed", not_axes, lambda d, c, res: d["axes"].reverse())
+        edited("certified axes reversed", not_axes, lambda d, c, res: c["axes"].reverse())
+    return out
+
+
+def _ulp(v: float) -> float:
+    return float(np.nextafter(v, np.inf))
+
+
+def _put(section: dict, which: str, value: dict) -> None:
+    section[which] = copy.deepcopy(value)

@@ -17,7 +17,7 @@ import tomllib
 
 import numpy as np
 import pytest
-from certified_designs import scaled, with_added_axis
+from certified_designs import forgeries, scaled, with_added_axis
 from stagehil import formats
 from stagehil.cli import main
 from stagehil.design.config import config_from_dict
@@ -188,3 +188,24 @@ def test_filters_export_refuses_a_forged_result(genuine, tmp_path, capsys):
         )
         == 0
     )
+
+
+def test_every_forgery_of_a_genuine_result_is_refused_by_every_reader(genuine, tmp_path, capsys):
+    """A sweep of edits (``certified_designs.forgeries``): read_design, the measurement service's
+    check and ``filters export`` refuse each, naming the bank and what is wrong."""
+    cases = forgeries(genuine)
+    assert len(cases) >= 50 and len({name for name, *_ in cases}) == len(cases)
+    for name, forged, which, fragment in cases:
+        assert forged != genuine, name  # each case really edits the result
+        message = _refusal(forged, which)
+        assert message.startswith(f"the {which} filters are not the ones their certificate certifies: ")
+        assert fragment in message, (name, message)
+        if which == "optimized":
+            with pytest.raises(formats.CertificateMismatchError):
+                check_design(forged)
+    for name, forged, which, fragment in cases[::5]:  # the CLI's message, for a sample
+        write_json_atomic(tmp_path / "f.json", forged)
+        argv = ["filters", "export", "--design", str(tmp_path / "f.json"), "--which", which, "--rate", "5000"]
+        assert main(argv) == 2, name
+        err = capsys.readouterr().err
+        assert fragment in err and err.rstrip().endswith("; not exported"), (name, err)
