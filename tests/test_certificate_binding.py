@@ -171,6 +171,13 @@ def test_filters_export_refuses_a_forged_result(genuine, tmp_path, capsys):
     assert code == 2
     assert f"{tmp_path / 'forged.json'}: the optimized filters are not the ones their certificate" in err
     assert "not exported" in err
+    # measure spectra --filter refuses it before it opens a session (--connect names no listener)
+    argv = ["measure", "spectra", "--stage", "s1", "--out", str(tmp_path / "scan.npz")]
+    argv += ["--filter", str(tmp_path / "forged.json"), "--connect", "tcp/127.0.0.1:9", "--force-design"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"--filter {tmp_path / 'forged.json'}: the optimized filters are not the ones their" in err
+    assert not (tmp_path / "scan.npz").exists()
     write_json_atomic(tmp_path / "genuine.json", genuine)
     out = tmp_path / "c.json"
     assert (
