@@ -244,7 +244,8 @@ def read_design(data: Any, which: str = "optimized") -> FilterBank:
 def with_bank_installed(data: Any, which: str) -> dict:
     """A design result whose ``optimized`` slots hold bank ``which`` (its filters, certificate,
     metrics and predictions): the stage installs a result's optimized bank, so this is how the
-    initial filters of a design are deployed and scanned. ``which = "optimized"`` returns ``data``."""
+    initial filters of a design are deployed and scanned. ``which = "optimized"`` returns ``data``.
+    The certificate moves with its binding, so the moved bank verifies (:func:`read_design`) as is."""
     result = check_design(data)
     if which == "optimized":
         return result
