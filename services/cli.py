@@ -154,13 +154,19 @@ def _cmd_stage_run(args: argparse.Namespace) -> int:
     id is alive on the bus already, 1 failed."""
     import zenoh
     from stagehil import bus
-    from stagehil.stage.service import serve
+    from stagehil.stage.service import MAX_QUEUED, MAX_QUEUED_S, serve
 
     cmd = "stage run"
     if (code := _bad_stage_id(cmd, args.id)) is not None:
         return code
     if not (args.rate > 0 and args.batch_ms > 0):
         return _error(cmd, f"--rate ({args.rate} Hz) and --batch-ms ({args.batch_ms}) must be > 0", 2)
+    max_queued = MAX_QUEUED if args.max_queued is None else args.max_queued
+    max_queued_s = MAX_QUEUED_S if args.max_queued_s is None else args.max_queued_s
+    if max_queued < 1:
+        return _error(cmd, f"--max-queued ({max_queued}) must be >= 1", 2)
+    if not (max_queued_s > 0 and max_queued_s != float("inf")):  # (also refuses nan)
+        return _error(cmd, f"--max-queued-s ({max_queued_s}) must be a finite number of seconds > 0", 2)
     _, code = _zenoh_config(cmd, args)
     if code is not None:
         return code
@@ -176,6 +182,8 @@ def _cmd_stage_run(args: argparse.Namespace) -> int:
             noise=not args.no_noise,
             disturbances=not args.no_disturbances,
             batch_s=args.batch_ms / 1000.0,
+            max_queued=max_queued,
+            max_queued_s=max_queued_s,
             stop=_stop_on_signals(),
         )
     except zenoh.ZError as exc:  # e.g. the listen port is taken
@@ -468,6 +476,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-noise", action="store_true", help="switch the sensor noise off")
     run.add_argument("--no-disturbances", action="store_true", help="switch the generated disturbances off")
     run.add_argument("--batch-ms", type=float, default=10.0, help="stage time per published batch (ms)")
+    run.add_argument("--max-queued", type=int, default=None, metavar="N",
+                     help="most experiments waiting behind the running one (default 16)")
+    run.add_argument("--max-queued-s", type=float, default=None, metavar="S",
+                     help="most stage time (s) of the experiments queued and running (default 1800)")
     _add_zenoh_arguments(run)
     run.set_defaults(func=_cmd_stage_run)
 

@@ -272,3 +272,47 @@ def test_filters_are_armed_at_filter_from(stage_fmu):
         Plan(
             "bad", 5000.0, base.reference, base.acceleration, base.excitation, base.region, base.phase, n + 1
         )
+
+
+@pytest.mark.slow
+def test_plans_generated_on_demand_run_like_their_arrays(stage_fmu):
+    """The loop's output with a plan generated a block at a time (the synchronized scan's segments,
+    a multisine cut from one period) equals its output with the same plan as whole arrays: bitwise
+    but for the mass feedforward, computed per block (tolerance 1e-12 of the error's range)."""
+    from stagehil.multisine import MultisineSpec, Timing
+    from stagehil.stage.trajectory import ExcitationPlan, disturbance_period_s, synchronized_scan_plan
+
+    rng = np.random.default_rng(5)
+    lines = np.arange(1, 30)
+    spec = MultisineSpec(
+        Timing(5000.0, 500, periods=3), lines, rng.uniform(0, 1e-6, (1, lines.size)),
+        rng.uniform(-np.pi, np.pi, (1, lines.size)), ("z",),
+    )
+    runs = {}
+    for form in ("lazy", "arrays"):
+        with StageLoop(PARAMS, fmu_path=stage_fmu, seed=2) as loop:
+            exc = ExcitationPlan("e", 5000.0, loop.position, spec, (3,))
+            scan = synchronized_scan_plan(PARAMS, 5000.0, loop.position, loop.t, disturbance_period_s(PARAMS))
+            plans = [exc, _head(scan, 30000)]  # the approach, the wait and the first region's start
+            if form == "arrays":
+                plans = [p.materialize() for p in plans]
+            runs[form] = [_collect(loop, p, batch=50)[0] for p in plans]
+    for lazy, arrays in zip(runs["lazy"], runs["arrays"], strict=True):
+        for key in ("t", "reference", "excitation", "region", "phase"):
+            assert np.array_equal(lazy[key], arrays[key]), key
+        scale = np.max(np.abs(arrays["error"]))
+        np.testing.assert_allclose(lazy["error"], arrays["error"], rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(lazy["plant_input"], arrays["plant_input"], rtol=0, atol=1e-12 * scale)
+
+
+def _head(plan, n: int):
+    """The first ``n`` samples of a segment plan, still generated on demand."""
+    import dataclasses
+
+    pieces, left = [], n
+    for piece in plan.pieces:
+        if left <= 0:
+            break
+        pieces.append(dataclasses.replace(piece, n=min(piece.n, left)))
+        left -= piece.n
+    return dataclasses.replace(plan, pieces=tuple(pieces), filter_from=min(plan.filter_from, n))

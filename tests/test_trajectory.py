@@ -6,15 +6,22 @@ import itertools
 
 import numpy as np
 import pytest
+from stagehil.axes import AXES
 from stagehil.bus import PHASES
+from stagehil.multisine import MultisineSpec, Timing
 from stagehil.stage.model import load_stage_params
 from stagehil.stage.trajectory import (
+    SYNC_SETTLE_S,
+    ExcitationPlan,
     Plan,
     ScanProfile,
+    concatenate,
+    disturbance_period_s,
     hold_plan,
     idle_plan,
     region_windows,
     scan_plan,
+    synchronized_scan_plan,
 )
 
 PARAMS = load_stage_params()
@@ -156,3 +163,85 @@ def test_plan_validation_names_the_problem():
         Plan(**{**ok, "phase": np.full(n, len(PHASES))})
     with pytest.raises(ValueError, match="rate_hz"):
         Plan(**{**ok, "rate_hz": 0.0})
+
+
+# --- plans generated incrementally (what a queued experiment holds) -------------------------------
+
+
+def _eager_synchronized_scan(start: np.ndarray, t_now: float, period_s: float) -> Plan:
+    """The synchronized scan composed from whole array plans (the way it was built before it was
+    generated on demand): approach + idle hold + regions, each sampled whole."""
+    import dataclasses
+    import math
+
+    approach = scan_plan(PARAMS, RATE, start)
+    first = int(np.argmax(approach.phase == PH["accelerate"]))
+    home = approach.reference[first]
+    whole = scan_plan(PARAMS, RATE, home)
+    r_first = int(np.argmax(whole.phase == PH["accelerate"]))
+    fields = ("reference", "acceleration", "excitation", "region", "phase")
+    regions = Plan("r", RATE, *(getattr(whole, f)[r_first:] for f in fields))
+    steps = round(period_s * RATE)
+    wait = (-(round(t_now * RATE) + first)) % steps
+    settle = round(SYNC_SETTLE_S * RATE)
+    if wait < settle:
+        wait += steps * math.ceil((settle - wait) / steps)
+    head = Plan("a", RATE, *(getattr(approach, f)[:first] for f in fields))
+    plan = concatenate("scan", [head, idle_plan("s", RATE, home, wait / RATE), regions])
+    return dataclasses.replace(plan, filter_from=plan.n - regions.n)
+
+
+@pytest.mark.parametrize("t_now", [0.0, 3.2106, 17.0])
+def test_synchronized_scan_generated_on_demand_equals_the_whole_arrays(t_now):
+    period = disturbance_period_s(PARAMS)
+    lazy = synchronized_scan_plan(PARAMS, RATE, START, t_now, period)
+    eager = _eager_synchronized_scan(START, t_now, period)
+    assert (lazy.n, lazy.filter_from) == (eager.n, eager.filter_from)
+    fields = ("reference", "acceleration", "excitation", "region", "phase")
+    whole = lazy.materialize()
+    for f in fields:  # bit for bit: the same arithmetic per sample
+        assert np.array_equal(getattr(whole, f), getattr(eager, f)), f
+    for k0 in range(0, lazy.n, 7919):  # blocks of a prime length, across the pieces' borders
+        c = lazy.chunk(k0, min(lazy.n, k0 + 7919))
+        for f in fields:
+            assert np.array_equal(getattr(c, f), getattr(eager, f)[k0 : k0 + 7919]), (f, k0)
+    assert np.array_equal(lazy.end_position, eager.reference[-1])
+    assert lazy.nbytes < 16_000 < eager.nbytes / 1000  # kilobytes instead of ~30 MB
+
+
+def test_excitation_plan_cuts_spec_signal_sample_for_sample():
+    rng = np.random.default_rng(3)
+    lines = np.arange(1, 40)
+    spec = MultisineSpec(
+        Timing(RATE, 1000, periods=3, transient_periods=1),
+        lines,
+        rng.uniform(0, 1e-6, (2, lines.size)),
+        rng.uniform(-np.pi, np.pi, (2, lines.size)),
+        ("theta_z", "x"),
+    )
+    plan = ExcitationPlan("e", RATE, START, spec, (2, 0))
+    expected = np.zeros((spec.n_samples, 6))
+    expected[:, [2, 0]] = spec.signal()
+    got = np.concatenate([plan.chunk(k, min(plan.n, k + 613)).excitation for k in range(0, plan.n, 613)])
+    assert np.array_equal(got, expected)  # tolerance 0: cut from the same period
+    whole = plan.materialize()
+    assert np.all(whole.reference == START) and np.all(whole.phase == PH["excite"]) and not whole.region.any()
+    assert np.array_equal(plan.end_position, START) and plan.n == 4000
+
+
+def test_a_queued_ten_minute_excitation_holds_kilobytes():
+    lines = np.arange(1, 200)
+    spec = MultisineSpec(Timing(RATE, 10000, periods=299, transient_periods=1), lines,
+                         np.full((6, lines.size), 1e-7), np.zeros((6, lines.size)), tuple(AXES))
+    plan = ExcitationPlan("long", RATE, START, spec, tuple(range(6)))
+    assert plan.duration_s == 600.0
+    assert plan.nbytes < 25_000  # the spec: 6 x 199 amplitudes and phases (an array plan: ~500 MB)
+    plan.chunk(0, 50)
+    assert plan.nbytes < 25_000 + 10000 * 6 * 8  # running: plus one period
+
+
+def test_chunk_ranges_are_checked():
+    plan = hold_plan("h", RATE, START, np.zeros((10, 6)))
+    for a, b in ((0, 0), (-1, 3), (5, 11)):
+        with pytest.raises(ValueError, match=r"chunk \[.*\) is not a non-empty range within \[0, 10\)"):
+            plan.chunk(a, b)

@@ -4,7 +4,9 @@ An experiment ends with the stage's end-of-experiment record (``stagehil/stage/<
 which always follows the experiment's batches: the client waits for it (not for the batch flagged
 ``last``, which a stopped or failed experiment never sends), and when batches stop or its link to
 the stage came back it asks the stage's ``status``, whose history has the record too. A stopped or
-failed experiment raises :class:`StageError` with the stage's reason; so does a stage whose
+failed experiment raises :class:`StageError` with the stage's reason (a cancelled one, by
+:meth:`StageClient.cancel` or any other peer's ``cmd/cancel``, is ``stopped`` with reason
+``cancelled ...``: :class:`ExperimentEndedError`); so does a stage whose
 liveliness token disappears while the client waits (within the bus lease). Samples are read from
 Zenoh FIFO channels on reader threads (``bus.ChannelReader``), never in Zenoh's receive path.
 
@@ -34,6 +36,21 @@ def experiment_name(kind: str) -> str:
 
 class StageError(RuntimeError):
     """The stage refused a command, did not answer, or the data of an experiment is incomplete."""
+
+
+class ExperimentEndedError(StageError):
+    """The experiment ended ``stopped`` or ``failed`` on the stage (``record`` is its end record)."""
+
+    def __init__(self, message: str, record: dict) -> None:
+        super().__init__(message)
+        self.record = record
+
+    @property
+    def cancelled(self) -> bool:
+        """Whether it was cancelled (``cmd/cancel``) rather than stopped by a shutdown or failed."""
+        return self.record.get("state") == "stopped" and str(self.record.get("error") or "").startswith(
+            "cancelled"
+        )
 
 
 @dataclass(frozen=True)
@@ -230,6 +247,14 @@ class StageClient:
             f"(is it running, and is this session connected to it?)"
         )
 
+    def cancel(self, experiment: str | None = None) -> list[dict]:
+        """Cancel ``experiment`` on the stage (None: every queued and the running one); returns the
+        stage's ``cancelled`` list ``[{"experiment", "was"}]``. Raises StageError if it refuses (an
+        unknown or already ended experiment). A :meth:`run` waiting for it raises
+        :class:`ExperimentEndedError`."""
+        payload = {"all": True} if experiment is None else {"experiment": experiment}
+        return list(self.command("cancel", payload)["cancelled"])
+
     def run(self, command: str, payload: dict, timeout_s: float) -> ExperimentData:
         """Start an experiment (``scan`` or ``excite``) and return its complete data.
 
@@ -263,10 +288,14 @@ class StageClient:
         note = _undecodable_note(bad)
         if record["state"] != "done":
             got = sum(b.data.shape[0] for b in pending.batches)
-            raise StageError(
+            raise ExperimentEndedError(
                 f"experiment {name} on stage {self.stage_id} {record['state']}: "
-                f"{record.get('error') or 'no reason given'} ({got} of {expected} samples received){note}"
+                f"{record.get('error') or 'no reason given'} ({got} of {expected} samples received){note}",
+                record,
             )
+        # the count the stage ran: an experiment queued behind a cancelled one is planned again when
+        # it starts (a scan's approach and synchronization wait then differ from the announcement)
+        expected = record["samples"]
         batches = sorted(pending.batches, key=lambda b: b.seq)
         if pending.relinked:
             note += "; the link to the stage was lost and re-established during the experiment"

@@ -49,9 +49,17 @@ from stagehil.stage.controller import Controller, ControllerTuning, design_contr
 from stagehil.stage.fmu_build import build_fmu
 from stagehil.stage.fmu_driver import FMI2_OK, FmuError, StageFmu
 from stagehil.stage.model import N_AXES, StageParams, load_stage_params
-from stagehil.stage.trajectory import Plan
+from stagehil.stage.trajectory import AnyPlan, PlanChunk
 
 __all__ = ["FmuError", "LoopBatch", "RunStats", "StageLoop", "filter_state_space"]
+
+BLOCK_SAMPLES = 2000  # the loop asks its plan for this many samples at a time (at least one batch)
+# Filter bank limits. A sample is one dense matrix-vector product whose rows and columns grow with the
+# bank's second-order sections (2 states each): (n + 18) x (n + 42), n = 2 sections + controller
+# states. At 5 kHz 192 sections (32 on each axis) cost 22 us per sample against 3.6 without filters,
+# 384 cost 248 us, more than the 200 us sample period (benchmarks/bench_stage_limits.py prints it).
+MAX_RESONANCES_PER_AXIS = 32
+MAX_STEP_MULADDS_PER_S = 1.2e9  # multiply-adds of the step per second of stage time: rate x rows x cols
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,11 +274,55 @@ class StageLoop:
             )
         return (self._buf, *self._views)
 
+    # --- filter limits -----------------------------------------------------------------------------
+
+    def step_muladds_per_s(self, sections: int) -> float:
+        """Multiply-adds per second of stage time of the loop's step with ``sections`` filter sections."""
+        n = 2 * sections + self.controller.state_space()[0].shape[0]
+        return self.rate_hz * (n + 18) * (n + 42)
+
+    @property
+    def max_filter_sections(self) -> int:
+        """The most filter sections (resonances, all axes) within ``MAX_STEP_MULADDS_PER_S`` at this rate."""
+        lo, hi = 0, N_AXES * MAX_RESONANCES_PER_AXIS
+        if self.step_muladds_per_s(0) > MAX_STEP_MULADDS_PER_S:
+            return 0
+        while lo < hi:  # the largest count within the budget
+            mid = (lo + hi + 1) // 2
+            lo, hi = (mid, hi) if self.step_muladds_per_s(mid) <= MAX_STEP_MULADDS_PER_S else (lo, mid - 1)
+        return lo
+
+    def filter_limit_error(self, bank: FilterBank | DiscreteFilterBank | None) -> str | None:
+        """Why this loop does not take ``bank`` (too many resonances on an axis, or in all for the
+        per-sample cost at this rate), or None. One resonance is one second-order section."""
+        if bank is None:
+            return None
+        sizes = (
+            {a: bank.n_resonances(a) for a in bank.axes}
+            if isinstance(bank, FilterBank)
+            else {a: int(sos.shape[0]) for a, sos in bank.sections.items()}
+        )
+        for axis, k in sizes.items():
+            if k > MAX_RESONANCES_PER_AXIS:
+                return (
+                    f"axis {axis!r} has {k} resonances, more than the stage's limit of "
+                    f"{MAX_RESONANCES_PER_AXIS} per axis (max_resonances_per_axis)"
+                )
+        total, most = sum(sizes.values()), self.max_filter_sections
+        if total > most:
+            return (
+                f"the bank has {total} resonances (second-order sections) in all, more than the "
+                f"{most} the loop takes at {self.rate_hz:g} Hz: its per-sample cost would be "
+                f"{self.step_muladds_per_s(total):.3g} multiply-adds per second of stage time, above the "
+                f"limit of {MAX_STEP_MULADDS_PER_S:.3g} (max_step_muladds_per_s)"
+            )
+        return None
+
     # --- running ---------------------------------------------------------------------------------
 
     def run(
         self,
-        plan: Plan,
+        plan: AnyPlan,
         *,
         batch_samples: int,
         on_batch: Callable[[LoopBatch], None],
@@ -298,7 +350,6 @@ class StageLoop:
         arm = 0 if plan.filter_from is None else plan.filter_from  # filter slot identity before it
         W[0, :nf] = self._xf if plan.filter_from is None else 0.0
         W[0, nf:n_s] = self._xc
-        ff = feedforward_wrench(self.params, plan.acceleration)
         M, M_bypass, h = self._M, self._M_bypass, self.h
         c, get_real, set_real, do_step = self._calls
         y_vr, f_vr = self._y_vr_addr, self._f_vr_addr
@@ -306,15 +357,22 @@ class StageLoop:
         late, worst, batches, done, stopped = 0, 0.0, 0, 0, False
         wall0 = time.perf_counter()
         try:
+            block: PlanChunk | None = None  # the plan's samples [b0, b0 + len), BLOCK_SAMPLES or more
+            b0, per_block = 0, batch_samples * max(1, BLOCK_SAMPLES // batch_samples)
             while done < plan.n:
                 if stop is not None and stop.is_set():
                     stopped = True
                     break
                 nb = min(batch_samples, plan.n - done)
                 k0, k1 = done, done + nb
-                W[:nb, o_r : o_r + 6] = plan.reference[k0:k1]
-                W[:nb, o_x : o_x + 6] = plan.excitation[k0:k1]
-                W[:nb, o_ff : o_ff + 6] = ff[k0:k1]
+                if block is None or k1 > b0 + block.phase.shape[0]:
+                    b0 = k0
+                    block = plan.chunk(b0, min(plan.n, b0 + per_block))
+                    ff_block = feedforward_wrench(self.params, block.acceleration)
+                j0, j1 = k0 - b0, k1 - b0
+                W[:nb, o_r : o_r + 6] = block.reference[j0:j1]
+                W[:nb, o_x : o_x + 6] = block.excitation[j0:j1]
+                W[:nb, o_ff : o_ff + 6] = ff_block[j0:j1]
                 kg = self._k
                 for i in range(nb):
                     if (s := get_real(c, y_vr, 6, y_addr[i])) != FMI2_OK:
@@ -327,16 +385,16 @@ class StageLoop:
                 self._k = kg + nb
                 batch = LoopBatch(
                     t=(kg + np.arange(nb)) * h,
-                    reference=plan.reference[k0:k1],
+                    reference=block.reference[j0:j1],
                     error=W[1 : nb + 1, o_e : o_e + 6].copy(),
                     plant_input=W[1 : nb + 1, o_ug : o_ug + 6].copy(),
-                    excitation=plan.excitation[k0:k1],
-                    region=plan.region[k0:k1],
-                    phase=plan.phase[k0:k1],
+                    excitation=block.excitation[j0:j1],
+                    region=block.region[j0:j1],
+                    phase=block.phase[j0:j1],
                 )
                 W[0, :n_s] = W[nb, :n_s]
                 done = k1
-                self.position = plan.reference[k1 - 1].copy()
+                self.position = np.array(block.reference[j1 - 1])
                 batches += 1
                 if paced:
                     lateness = time.perf_counter() - (wall0 + k1 * h)

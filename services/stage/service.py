@@ -7,13 +7,22 @@
 - after every experiment (done, stopped or failed) publishes one end-of-experiment record on
   ``stagehil/stage/<id>/experiments``, through the same FIFO after the experiment's batches,
   never dropped;
-- answers ``stagehil/stage/<id>/cmd/{scan,excite,filter,status}`` (JSON in, JSON out);
+- answers ``stagehil/stage/<id>/cmd/{scan,excite,filter,cancel,status}`` (JSON in, JSON out);
 - holds the liveliness token ``stagehil/stage/<id>`` while it runs.
 
 Experiments run one at a time on a worker thread, in the order they were asked for. Stage time
 advances only while an experiment runs (the plant is held in between). Experiment names are
 unique per stage run; an experiment is at most ``max_experiment_s`` of stage time. Once the FMU
 has failed the stage refuses new experiments and its status says ``failed`` with the reason.
+
+Bounds: at most ``max_queued`` experiments wait behind the running one, and the experiments
+queued and running hold at most ``max_queued_s`` of stage time; a queued experiment holds its
+description (a multisine spec, a scan's segments: kilobytes), never its samples, which the loop
+generates a block at a time. ``cmd/cancel`` ends a queued experiment at once and the running one
+before its next batch, both ``stopped`` with their end record and the reason. An experiment queued
+behind one that was cancelled is planned again, when it starts, from where the stage then is.
+A filter bank is limited to ``MAX_RESONANCES_PER_AXIS`` resonances per axis and, in all, to what
+keeps the loop's per-sample cost within ``MAX_STEP_MULADDS_PER_S`` (``stagehil.stage.runner``).
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ import queue
 import socket
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,12 +46,25 @@ from stagehil.filters import FilterBank
 from stagehil.multisine import MultisineSpec
 from stagehil.stage.model import closed_loop_matrix
 from stagehil.stage.publisher import SignalPublisher
-from stagehil.stage.runner import FmuError, LoopBatch, RunStats, StageLoop, filter_state_space
-from stagehil.stage.trajectory import Plan, disturbance_period_s, hold_plan, synchronized_scan_plan
+from stagehil.stage.runner import (
+    MAX_RESONANCES_PER_AXIS,
+    MAX_STEP_MULADDS_PER_S,
+    FmuError,
+    LoopBatch,
+    RunStats,
+    StageLoop,
+    filter_state_space,
+)
+from stagehil.stage.trajectory import AnyPlan, ExcitationPlan, disturbance_period_s, synchronized_scan_plan
 
 log = logging.getLogger(__name__)
-COMMANDS = ("scan", "excite", "filter", "status")
+COMMANDS = ("scan", "excite", "filter", "cancel", "status")
 MAX_EXPERIMENT_S = 600.0  # default cap of one experiment's stage time (s)
+MAX_QUEUED = 16  # default cap of the experiments waiting behind the running one
+MAX_QUEUED_S = 1800.0  # default cap of the stage time (s) of the experiments queued and running
+CANCELLED_QUEUED = "cancelled (cmd/cancel) before it started"
+CANCELLED_RUNNING = "cancelled (cmd/cancel) during the experiment"
+SHUT_DOWN_RUNNING = "the stage was shut down during the experiment"
 MAX_EXCITATION = 1e-2  # default cap of a multisine's peak per axis (m or rad, error units)
 MAX_NAME_LENGTH = 200
 
@@ -59,11 +82,18 @@ def closed_loop_radius(loop: StageLoop, bank: FilterBank) -> float:
 
 @dataclass(eq=False)
 class Experiment:
+    """One queued, running or ended experiment. ``plan`` was made for ``start_position`` (6,) at
+    stage time ``t_start`` (s); ``replan(position, t)`` makes it again for another start."""
+
     id: str
     kind: str
-    plan: Plan | None  # released when the experiment ends
+    plan: AnyPlan | None  # released when the experiment ends
     t_start: float  # stage time (s) at which the plan starts
+    start_position: np.ndarray
+    replan: Callable[[np.ndarray, float], AnyPlan] | None
     state: str = "queued"  # queued | running | done | stopped | failed
+    cancel: threading.Event = field(default_factory=threading.Event, repr=False)  # stop it
+    stop_reason: str | None = None  # why ``cancel`` was set
     stats: RunStats | None = None
     error: str | None = None
     filter: dict | None = None  # the filter bank installed while it ran
@@ -75,9 +105,9 @@ class Experiment:
 
     def __post_init__(self) -> None:
         assert self.plan is not None
-        self.samples = int(self.plan.reference.shape[0])
+        self.samples = int(self.plan.n)
         self.rate_hz = float(self.plan.rate_hz)
-        self.end_position = np.array(self.plan.reference[-1])
+        self.end_position = self.plan.end_position
 
     @property
     def t_end(self) -> float:
@@ -132,7 +162,9 @@ class StageService:
     """Zenoh front of one ``StageLoop``; ``start()`` declares everything, ``close()`` undoes it.
 
     ``max_experiment_s``: longest experiment accepted (stage time, s); ``max_excitation``: largest
-    multisine peak accepted per axis (m or rad).
+    multisine peak accepted per axis (m or rad); ``max_queued``: most experiments waiting behind the
+    running one; ``max_queued_s``: most stage time (s) of the experiments queued and running (the
+    running one counts with what is left of it).
     """
 
     session: object
@@ -142,6 +174,8 @@ class StageService:
     batch_s: float = 0.01
     max_experiment_s: float = MAX_EXPERIMENT_S
     max_excitation: float = MAX_EXCITATION
+    max_queued: int = MAX_QUEUED
+    max_queued_s: float = MAX_QUEUED_S
     listen: tuple[str, ...] = ()  # the session's listen endpoints (reported in status)
     _jobs: queue.Queue = field(default_factory=queue.Queue, init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False)  # the state below
@@ -161,6 +195,15 @@ class StageService:
         """Scans start their regions on this grid of stage time (the floor vibration's period)."""
         return disturbance_period_s(self.loop.params)
 
+    def __post_init__(self) -> None:
+        q = self.max_queued
+        if isinstance(q, bool) or not isinstance(q, int) or q < 1:
+            raise ValueError(f"max_queued must be an integer >= 1, got {q!r}")
+        for key in ("max_experiment_s", "max_queued_s"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{key} must be a finite number of seconds > 0, got {v!r}")
+
     def start(self) -> None:
         self.publisher = SignalPublisher(self.session, self.stage_id, block=not self.paced)
         self._queryables = [
@@ -176,6 +219,10 @@ class StageService:
         worker and the publisher, undeclare everything."""
         with self._plan_lock:  # no experiment is being queued now, and none will be
             self._stop.set()
+        with self._lock:  # the worker checks the stop event under this lock before it starts one
+            if (exp := self._current) is not None:
+                exp.stop_reason = exp.stop_reason or SHUT_DOWN_RUNNING
+                exp.cancel.set()
         self._jobs.put(None)
         for q in self._queryables:
             q.undeclare()
@@ -208,11 +255,12 @@ class StageService:
         name = _experiment_name(request)
         with self._plan_lock:
             name = self._admit("scan", name)
-            position, t_start = self._queued_end()
-            plan = synchronized_scan_plan(
-                self.loop.params, self.loop.rate_hz, position, t_start, self.sync_period_s
-            )
-            return self._enqueue("scan", plan, name, t_start)
+            params, rate, period = self.loop.params, self.loop.rate_hz, self.sync_period_s
+
+            def plan(position: np.ndarray, t_start: float) -> AnyPlan:
+                return synchronized_scan_plan(params, rate, position, t_start, period)
+
+            return self._enqueue("scan", plan, name)
 
     def cmd_excite(self, request: dict) -> dict:
         """Queue an excitation experiment: ``{"spec": <stagehil.multisine/1>, "experiment": name?}``."""
@@ -237,15 +285,16 @@ class StageService:
                     f"spec input {axis!r}: peak excitation {p:.3g} exceeds the limit of "
                     f"{self.max_excitation:g} (m or rad) per axis"
                 )
-        signal = spec.signal()
-        excitation = np.zeros((signal.shape[0], len(AXES)))
-        for j, axis in enumerate(spec.inputs):
-            excitation[:, AXES.index(axis)] = signal[:, j]
+        columns = tuple(AXES.index(axis) for axis in spec.inputs)
         with self._plan_lock:
             name = self._admit("excite", name)
-            position, t_start = self._queued_end()
-            plan = hold_plan(name, self.loop.rate_hz, position, excitation)
-            return self._enqueue("excite", plan, name, t_start)
+            rate = self.loop.rate_hz
+
+            def plan(position: np.ndarray, t_start: float) -> AnyPlan:
+                del t_start  # a hold starts whenever it starts
+                return ExcitationPlan(name, rate, position, spec, columns)
+
+            return self._enqueue("excite", plan, name)
 
     def cmd_filter(self, request: dict) -> dict:
         """Install the optimized filters of a design result (``stagehil.design/1``), or ``{"clear": true}``.
@@ -270,6 +319,8 @@ class StageService:
                     "error": f"filter refused: expected a design result (format {formats.DESIGN}) "
                     'or {"clear": true}',
                 }
+            if (refusal := self._bank_size_refusal(request)) is not None:  # before any costly check
+                return refusal
             try:
                 bank = formats.read_design(request, "optimized")
             except formats.UncertifiedBankError as exc:
@@ -310,6 +361,59 @@ class StageService:
                     "stage %s: design installed by force: %s", self.stage_id, "; ".join(design["overridden"])
                 )
             return {"ok": True, "filter": self._filter_json, "design": design}
+
+    def _bank_size_refusal(self, request: dict) -> dict | None:
+        """A refusal if the design's optimized bank is larger than the loop takes (see
+        ``StageLoop.filter_limit_error``); None if it is not, or is malformed (read_design says how)."""
+        try:
+            bank = formats.design_bank(request, "optimized")
+        except ValueError:
+            return None
+        if (error := self.loop.filter_limit_error(bank)) is not None:
+            return {"ok": False, "error": f"filter refused: {error}"}
+        return None
+
+    def cmd_cancel(self, request: dict) -> dict:
+        """Cancel ``{"experiment": name}`` or ``{"all": true}`` (every queued and the running one).
+
+        A queued experiment ends at once: ``stopped``, reason ``CANCELLED_QUEUED``, its end record
+        published; the running one stops before its next batch: ``stopped``, ``CANCELLED_RUNNING``,
+        its record after its batches. Reply ``{"ok": true, "cancelled": [{"experiment", "was":
+        "queued" | "running"}]}``; an experiment that is not queued or running is refused by name.
+        """
+        _check_keys(request, ("experiment", "all"))
+        everything = request.get("all", False)
+        if everything is not True and everything is not False:
+            raise ValueError(f"'all' must be true or false, got {everything!r}")
+        name = request.get("experiment")
+        if everything == (name is not None):
+            raise ValueError('give either "experiment": <name> or "all": true')
+        if name is not None and not isinstance(name, str):
+            raise ValueError(f"'experiment' must be a string, got {type(name).__name__} {name!r}")
+        cancelled, records = [], []
+        with self._lock:
+            if everything:
+                targets = list(self._active)
+            else:
+                targets = [e for e in self._active if e.id == name]
+                if not targets:
+                    known = next((e for e in reversed(self._history) if e.id == name), None)
+                    if known is not None:
+                        raise ValueError(f"experiment {name!r} has already ended ({known.state})")
+                    raise ValueError(f"no experiment {name!r} is queued or running on this stage")
+            for exp in targets:
+                cancelled.append({"experiment": exp.id, "was": exp.state})
+                if exp.state == "queued":  # the worker skips it when it comes to it
+                    none = {"samples": 0, "batches": 0}
+                    records.append(self._mark_ended(exp, "stopped", CANCELLED_QUEUED, none))
+                else:
+                    exp.stop_reason = exp.stop_reason or CANCELLED_RUNNING
+                    exp.cancel.set()
+        for record in records:
+            self.publisher.finish(record)
+        if cancelled:
+            log.info("stage %s: cancelled %s", self.stage_id, ", ".join(c["experiment"] for c in cancelled))
+        return {"ok": True, "cancelled": cancelled}
 
     def _design_mismatches(self, request: dict) -> list[str]:
         """Why a design result was not made for this stage (its axis set, the stage of its data)."""
@@ -355,10 +459,18 @@ class StageService:
                 "error": failure,
                 "current": current,
                 "queued": sum(e.state == "queued" for e in self._active),
+                "queued_s": self._held_stage_s(),
                 "t": self.loop.t,
                 "rate_hz": self.loop.rate_hz,
                 "paced": self.paced,
                 "max_experiment_s": self.max_experiment_s,
+                "max_queued": self.max_queued,
+                "max_queued_s": self.max_queued_s,
+                "filter_limits": {
+                    "max_resonances_per_axis": MAX_RESONANCES_PER_AXIS,
+                    "max_sections": self.loop.max_filter_sections,
+                    "max_step_muladds_per_s": MAX_STEP_MULADDS_PER_S,
+                },
                 "filter": self._filter_json,
                 "design": self._design,
                 "published": self.publisher.published,
@@ -375,6 +487,12 @@ class StageService:
         if (failure := self.failure()) is not None:
             raise ValueError(f"refused: the stage has failed and runs no more experiments ({failure})")
         with self._lock:
+            queued = sum(e.state == "queued" for e in self._active)
+            if queued >= self.max_queued:
+                raise ValueError(
+                    f"refused: {queued} experiments are queued already, this stage's limit "
+                    f"(max_queued = {self.max_queued}); wait for them to run, or cancel some (cmd/cancel)"
+                )
             if name is None:
                 name = next(n for k in self._counter if (n := f"{kind}-{k}") not in self._names)
             elif name in self._names:
@@ -391,17 +509,36 @@ class StageService:
             )
 
     def _queued_end(self) -> tuple[np.ndarray, float]:
-        """Position and stage time at which the next queued experiment will start."""
-        with self._lock:
-            last = self._active[-1] if self._active else None
-            if last is None:  # nothing queued or running: the loop is where the last one left it
-                return self.loop.position.copy(), self.loop.t
-            return last.end_position, last.t_end
+        """Position and stage time at which the next queued experiment will start (call locked)."""
+        last = self._active[-1] if self._active else None
+        if last is None:  # nothing queued or running: the loop is where the last one left it
+            return self.loop.position.copy(), self.loop.t
+        return last.end_position, last.t_end
 
-    def _enqueue(self, kind: str, plan: Plan, name: str, t_start: float) -> dict:
-        self._check_length(plan.n / plan.rate_hz)
-        exp = Experiment(name, kind, plan, t_start=t_start)
+    def _held_stage_s(self) -> float:
+        """Stage time (s) of the experiments queued, and what is left of the running one (locked)."""
+        t = self.loop.t
+        return sum(
+            max(0.0, e.t_end - t) if e.state == "running" else e.samples / e.rate_hz for e in self._active
+        )
+
+    def _enqueue(self, kind: str, make_plan: Callable[[np.ndarray, float], AnyPlan], name: str) -> dict:
+        """Plan the experiment from where the queue ends and queue it, within the stage's bounds."""
         with self._lock:
+            position, t_start = self._queued_end()
+        plan = make_plan(position, t_start)
+        stage_s = plan.n / plan.rate_hz
+        self._check_length(stage_s)
+        exp = Experiment(name, kind, plan, t_start, position, make_plan)
+        with self._lock:
+            held = self._held_stage_s()
+            if held + stage_s > self.max_queued_s * (1 + 1e-12):
+                raise ValueError(
+                    f"refused: the experiments queued and running hold {held:.6g} s of stage time; with "
+                    f"this one's {stage_s:.6g} s that is more than this stage's limit of "
+                    f"{self.max_queued_s:g} s (max_queued_s); wait for them to run, or cancel some "
+                    "(cmd/cancel)"
+                )
             self._names.add(name)
             self._active.append(exp)
             self._history.append(exp)
@@ -424,6 +561,8 @@ class StageService:
                 return
             counts = {"samples": 0, "batches": 0}
             with self._lock:
+                if exp.state != "queued":  # cancelled while it waited: it has ended already
+                    continue
                 shutting_down = self._stop.is_set()
                 if not shutting_down:  # from here on the experiment is no longer "queued"
                     self._current, exp.state, exp.filter = exp, "running", self._filter_json
@@ -432,9 +571,10 @@ class StageService:
                 self._end(exp, "stopped", "the stage shut down before the experiment started", counts)
                 continue
             try:
+                self._replan_if_moved(exp)
                 exp.stats = self._run(exp, counts)
                 if exp.stats.stopped:
-                    state, error = "stopped", "the stage was shut down during the experiment"
+                    state, error = "stopped", exp.stop_reason or SHUT_DOWN_RUNNING
                 else:
                     state, error = "done", None
             except Exception as exc:
@@ -445,9 +585,29 @@ class StageService:
                         self._failure = f"the FMU failed during {exp.id}: {exc}"
             self._end(exp, state, error, counts)
 
+    def _replan_if_moved(self, exp: Experiment) -> None:
+        """Plan ``exp`` again from where the stage is if that is not where it was planned to start
+        (an experiment before it was cancelled or stopped)."""
+        rate = exp.rate_hz
+        here, t = self.loop.position.copy(), self.loop.t
+        if round(t * rate) == round(exp.t_start * rate) and np.array_equal(here, exp.start_position):
+            return
+        assert exp.replan is not None
+        plan = exp.replan(here, t)
+        with self._lock:
+            exp.plan, exp.t_start, exp.start_position = plan, t, here
+            exp.samples, exp.end_position = plan.n, plan.end_position
+        log.info("stage %s: %s planned again from where the stage is (t = %.6g s)", self.stage_id, exp.id, t)
+
     def _end(self, exp: Experiment, state: str, error: str | None, counts: dict) -> None:
         """Mark the experiment ended (so it no longer counts as busy, and ``status`` shows its end
         record), then queue the record behind its batches."""
+        with self._lock:
+            record = self._mark_ended(exp, state, error, counts)
+        self.publisher.finish(record)
+
+    def _mark_ended(self, exp: Experiment, state: str, error: str | None, counts: dict) -> dict:
+        """Make ``exp``'s end record and mark it ended with it (call locked); returns the record."""
         record = bus.experiment_record(
             self.stage_id,
             exp.id,
@@ -458,14 +618,13 @@ class StageService:
             filter=exp.filter,
             design=exp.design,
         )
-        with self._lock:
-            exp.state, exp.error, exp.record = state, error, record
-            if exp in self._active:
-                self._active.remove(exp)
-            if self._current is exp:
-                self._current = None
-            exp.plan = None  # the history keeps summaries, not plans
-        self.publisher.finish(record)
+        exp.state, exp.error, exp.record = state, error, record
+        if exp in self._active:
+            self._active.remove(exp)
+        if self._current is exp:
+            self._current = None
+        exp.plan = exp.replan = None  # the history keeps summaries, not plans
+        return record
 
     def _run(self, exp: Experiment, counts: dict) -> RunStats:
         """Run one experiment, publishing every batch; the final batch is flagged ``last``."""
@@ -478,7 +637,7 @@ class StageService:
 
         batch_samples = max(1, round(self.batch_s * self.loop.rate_hz))
         return self.loop.run(
-            exp.plan, batch_samples=batch_samples, on_batch=on_batch, paced=self.paced, stop=self._stop
+            exp.plan, batch_samples=batch_samples, on_batch=on_batch, paced=self.paced, stop=exp.cancel
         )
 
 
@@ -494,6 +653,8 @@ def serve(
     noise: bool = True,
     disturbances: bool = True,
     batch_s: float = 0.01,
+    max_queued: int = MAX_QUEUED,
+    max_queued_s: float = MAX_QUEUED_S,
     stop: threading.Event | None = None,
 ) -> None:
     """Run one stage service until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM).
@@ -509,7 +670,14 @@ def serve(
         )
         with StageLoop(rate_hz=rate_hz, seed=seed, noise=noise, disturbances=disturbances) as loop:
             service = StageService(
-                session, stage_id, loop, paced=paced, batch_s=batch_s, listen=tuple(listen)
+                session,
+                stage_id,
+                loop,
+                paced=paced,
+                batch_s=batch_s,
+                max_queued=max_queued,
+                max_queued_s=max_queued_s,
+                listen=tuple(listen),
             )
             service.start()
             log.info("stage %s running (%s Hz, %s)", stage_id, rate_hz, "paced" if paced else "free-running")

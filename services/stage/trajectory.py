@@ -24,22 +24,47 @@ Sampling: ``reference[k]`` is the position at ``t_k = k / rate_hz`` (relative to
 T`` — with the zero-order hold of the loop, ``M acceleration[k]`` held over the interval reproduces the
 reference velocity of the rigid body exactly at every sample, and its position within ``T^2 a_peak / 12``
 (the jerk term; exact again wherever the acceleration returns to zero, e.g. in the constant phases).
+
+Plans are generated incrementally: the loop asks a plan for its samples one block at a time
+(``chunk(start, stop)``), so what a queued experiment holds is its description, not its samples.
+``Plan`` holds arrays (tests, benchmarks, short plans); ``SegmentPlan`` (the synchronized scan) holds
+its segments and samples them on demand, bit-identical to sampling the whole plan at once;
+``ExcitationPlan`` (a hold with a periodic multisine) holds the multisine spec and, once it runs, one
+period of its signal. ``AnyPlan`` is any of the three.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from stagehil.bus import PHASES
+from stagehil.multisine import MultisineSpec
 from stagehil.stage.model import N_AXES, StageParams
 
 PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
 SYNC_SETTLE_S = 0.5  # s: shortest hold between the approach step and the first acceleration
 _QUINTIC_PEAK_ACC = 10.0 / math.sqrt(3.0)  # max |s''| of 10 t^3 - 15 t^4 + 6 t^5 on [0, 1]
 _QUINTIC_PEAK_VEL = 1.875  # max |s'|
+
+
+@dataclass(frozen=True, eq=False)
+class PlanChunk:
+    """Samples ``[start, stop)`` of a plan: ``reference``, ``acceleration``, ``excitation`` (n, 6) and
+    ``region``, ``phase`` (n,) int, with the meaning of the fields of :class:`Plan`."""
+
+    reference: np.ndarray
+    acceleration: np.ndarray
+    excitation: np.ndarray
+    region: np.ndarray
+    phase: np.ndarray
+
+
+def _check_range(name: str, n: int, start: int, stop: int) -> None:
+    if not 0 <= start < stop <= n:
+        raise ValueError(f"plan {name!r}: chunk [{start}, {stop}) is not a non-empty range within [0, {n})")
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,6 +134,24 @@ class Plan:
     def t(self) -> np.ndarray:
         """Sample times relative to the plan start (n,), s."""
         return np.arange(self.n) / self.rate_hz
+
+    @property
+    def end_position(self) -> np.ndarray:
+        """The reference at the last sample (6,)."""
+        return np.array(self.reference[-1])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of sample data this plan holds."""
+        return sum(getattr(self, f).nbytes for f in _FIELDS)
+
+    def chunk(self, start: int, stop: int) -> PlanChunk:
+        """Samples ``[start, stop)`` (read-only views)."""
+        _check_range(self.name, self.n, start, stop)
+        return PlanChunk(*(getattr(self, f)[start:stop] for f in _FIELDS))
+
+    def materialize(self) -> Plan:
+        return self
 
 
 @dataclass(frozen=True)
@@ -183,24 +226,44 @@ def _move_time(d: np.ndarray, profile: ScanProfile) -> float:
     )
 
 
-def _sample(name: str, rate_hz: float, segments: list[_Segment]) -> Plan:
+def _sample_count(segments: list[_Segment], rate_hz: float) -> int:
+    """Samples of the plan of ``segments``: every ``t_k = k / rate_hz`` up to the end, inclusive."""
     total = segments[-1].t0 + segments[-1].duration
-    n = math.floor(total * rate_hz + 1e-9) + 1
-    t = np.arange(n + 1) / rate_hz  # one extra point for the mean acceleration of the last interval
-    pos = np.empty((n + 1, N_AXES))
-    vel = np.empty((n + 1, N_AXES))
-    region = np.zeros(n + 1, dtype=np.int64)
-    phase = np.zeros(n + 1, dtype=np.int64)
-    starts = np.array([s.t0 for s in segments])
+    return math.floor(total * rate_hz + 1e-9) + 1
+
+
+def _evaluate(
+    segments: tuple[_Segment, ...], starts: np.ndarray, rate_hz: float, m0: int, m1: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Position (m1 - m0, 6), mean acceleration over each interval (m1 - m0, 6), region and phase
+    (m1 - m0,) of samples ``m0..m1-1`` of the segments' sampling ``t_m = m / rate_hz``."""
+    t = np.arange(m0, m1 + 1) / rate_hz  # one extra point for the mean acceleration of the last interval
+    n = m1 - m0 + 1
+    pos = np.empty((n, N_AXES))
+    vel = np.empty((n, N_AXES))
+    region = np.zeros(n, dtype=np.int64)
+    phase = np.zeros(n, dtype=np.int64)
     idx = np.clip(np.searchsorted(starts, t + 1e-12, side="right") - 1, 0, len(segments) - 1)
-    for j, seg in enumerate(segments):
+    for j in range(int(idx[0]), int(idx[-1]) + 1):  # idx is non-decreasing
         sel = idx == j
         if np.any(sel):
+            seg = segments[j]
             pos[sel], vel[sel] = seg.evaluate(t[sel])
             region[sel] = seg.region
             phase[sel] = PHASE_INDEX[seg.phase]
     acc = np.diff(vel, axis=0) * rate_hz
-    return Plan(name, rate_hz, pos[:n], acc, np.zeros((n, N_AXES)), region[:n], phase[:n])
+    return pos[:-1], acc, region[:-1], phase[:-1]
+
+
+def _starts(segments: tuple[_Segment, ...]) -> np.ndarray:
+    return np.array([s.t0 for s in segments])
+
+
+def _sample(name: str, rate_hz: float, segments: list[_Segment]) -> Plan:
+    segs = tuple(segments)
+    n = _sample_count(segments, rate_hz)
+    pos, acc, region, phase = _evaluate(segs, _starts(segs), rate_hz, 0, n)
+    return Plan(name, rate_hz, pos, acc, np.zeros((n, N_AXES)), region, phase)
 
 
 def scan_plan(
@@ -210,7 +273,14 @@ def scan_plan(
 
     Raises ``ValueError`` if the scan would leave the stroke of ``stage.toml``.
     """
-    profile = profile or ScanProfile()
+    segs = _scan_segments(params, start, profile or ScanProfile())
+    plan = _sample("scan", float(rate_hz), segs)
+    _check_stroke(params, plan.reference.min(axis=0), plan.reference.max(axis=0))
+    return plan
+
+
+def _scan_segments(params: StageParams, start: np.ndarray, profile: ScanProfile) -> list[_Segment]:
+    """The segments of the 8-region scan from ``start`` (6,) (module docstring)."""
     start = np.asarray(start, dtype=float).reshape(N_AXES)
     if not np.all(np.isfinite(start)):
         raise ValueError(f"scan_plan: start must be finite, got {start.tolist()}")
@@ -242,15 +312,17 @@ def scan_plan(
         prev_region = reg.index
     if profile.final_settle_s > 0:
         add(profile.final_settle_s, "hold", "idle", 0, np.zeros(N_AXES))
-    plan = _sample("scan", float(rate_hz), segs)
+    return segs
+
+
+def _check_stroke(params: StageParams, low: np.ndarray, high: np.ndarray) -> None:
+    """ValueError if the sampled reference range ``[low, high]`` (6,) leaves the stroke in x or y."""
     for ax, (lo, hi) in ((0, params.stroke_x), (1, params.stroke_y)):
-        r = plan.reference[:, ax]
-        if r.min() < lo - 1e-12 or r.max() > hi + 1e-12:
+        if low[ax] < lo - 1e-12 or high[ax] > hi + 1e-12:
             raise ValueError(
-                f"scan_plan: the scan leaves the stroke along axis {ax} ([{r.min():.4f}, {r.max():.4f}] m, "
+                f"scan_plan: the scan leaves the stroke along axis {ax} ([{low[ax]:.4f}, {high[ax]:.4f}] m, "
                 f"stroke [{lo}, {hi}] m); reduce ScanProfile.run_in_s or accel_time_s"
             )
-    return plan
 
 
 def hold_plan(name: str, rate_hz: float, position: np.ndarray, excitation: np.ndarray) -> Plan:
@@ -333,6 +405,183 @@ def disturbance_period_s(params: StageParams, max_period_s: float = 60.0) -> flo
     return period
 
 
+@dataclass(frozen=True, eq=False)
+class _Piece:
+    """Samples ``first .. first + n - 1`` of the sampling of ``segments`` (at the plan's rate)."""
+
+    segments: tuple[_Segment, ...]
+    first: int
+    n: int
+    starts: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "starts", _starts(self.segments))
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentPlan:
+    """A plan made of pieces of sampled segment sequences, one after the other, sampled on demand.
+
+    ``chunk`` evaluates only the samples asked for, with the arithmetic of sampling each piece's
+    segments whole (``scan_plan``), so the samples are the same as those of the array plan. Holds a
+    few dozen segments (kilobytes) whatever its length.
+    """
+
+    name: str
+    rate_hz: float
+    pieces: tuple[_Piece, ...]
+    filter_from: int | None = None
+
+    @property
+    def n(self) -> int:
+        return sum(p.n for p in self.pieces)
+
+    @property
+    def duration_s(self) -> float:
+        return self.n / self.rate_hz
+
+    @property
+    def end_position(self) -> np.ndarray:
+        return self.chunk(self.n - 1, self.n).reference[0].copy()
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of array data this plan holds (its segments)."""
+        return sum(s.p0.nbytes + s.vec.nbytes for p in self.pieces for s in p.segments) + sum(
+            p.starts.nbytes for p in self.pieces
+        )
+
+    def chunk(self, start: int, stop: int) -> PlanChunk:
+        """Samples ``[start, stop)``: position, acceleration, zero excitation, region and phase."""
+        _check_range(self.name, self.n, start, stop)
+        parts = []
+        offset = 0
+        for piece in self.pieces:
+            a, b = max(start, offset), min(stop, offset + piece.n)
+            if a < b:
+                m0 = piece.first + a - offset
+                parts.append(_evaluate(piece.segments, piece.starts, self.rate_hz, m0, m0 + b - a))
+            offset += piece.n
+        columns = zip(*parts, strict=True)
+        pos, acc, region, phase = (np.concatenate(x) if len(parts) > 1 else x[0] for x in columns)
+        return PlanChunk(pos, acc, np.zeros_like(pos), region, phase)
+
+    def materialize(self) -> Plan:
+        """The whole plan as arrays (for tests and analysis; a scan at 5 kHz is ~30 MB)."""
+        c = self.chunk(0, self.n)
+        return Plan(self.name, self.rate_hz, *(getattr(c, f) for f in _FIELDS), filter_from=self.filter_from)
+
+
+@dataclass(frozen=True, eq=False)
+class ExcitationPlan:
+    """Hold ``position`` (6,) while injecting the multisine ``spec`` at the input of G, its input ``i``
+    on axis ``columns[i]`` (an index into the axis order); phase "excite", region 0.
+
+    Queued, it holds the spec (its line amplitudes and phases); running, also one period of the
+    signal (``period_samples x n_inputs`` floats), from which every chunk is cut: the samples are
+    those of ``spec.signal()``.
+    """
+
+    name: str
+    rate_hz: float
+    position: np.ndarray
+    spec: MultisineSpec
+    columns: tuple[int, ...]
+    filter_from: int | None = None
+    _period: list = field(default_factory=list, init=False, repr=False)  # [one period], once running
+
+    def __post_init__(self) -> None:
+        pos = np.array(self.position, dtype=float).reshape(N_AXES)
+        if not np.all(np.isfinite(pos)):
+            raise ValueError(f"ExcitationPlan {self.name!r}: position must be finite, got {pos.tolist()}")
+        pos.setflags(write=False)
+        object.__setattr__(self, "position", pos)
+        cols = tuple(int(c) for c in self.columns)
+        distinct = len(set(cols)) == len(cols) and all(0 <= c < N_AXES for c in cols)
+        if len(cols) != self.spec.n_inputs or not distinct:
+            raise ValueError(
+                f"ExcitationPlan {self.name!r}: columns {cols} must be {self.spec.n_inputs} distinct "
+                f"axis indices in [0, {N_AXES})"
+            )
+        object.__setattr__(self, "columns", cols)
+        if abs(self.spec.rate_hz - float(self.rate_hz)) > 1e-9 * float(self.rate_hz):
+            raise ValueError(
+                f"ExcitationPlan {self.name!r}: spec rate {self.spec.rate_hz} Hz differs from "
+                f"{self.rate_hz} Hz"
+            )
+
+    @property
+    def n(self) -> int:
+        return self.spec.n_samples
+
+    @property
+    def duration_s(self) -> float:
+        return self.n / self.rate_hz
+
+    @property
+    def end_position(self) -> np.ndarray:
+        return self.position.copy()
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of array data this plan holds (the spec, and one period once it ran)."""
+        s = self.spec
+        return (
+            self.position.nbytes + s.lines.nbytes + s.amplitudes.nbytes + s.phases.nbytes
+            + sum(a.nbytes for a in self._period)
+        )
+
+    def chunk(self, start: int, stop: int) -> PlanChunk:
+        _check_range(self.name, self.n, start, stop)
+        if not self._period:
+            self._period.append(self.spec.period_signal())
+        period = self._period[0]
+        nb = stop - start
+        exc = np.zeros((nb, N_AXES))
+        exc[:, list(self.columns)] = period[np.arange(start, stop) % period.shape[0]]
+        return PlanChunk(
+            np.broadcast_to(self.position, (nb, N_AXES)),
+            np.zeros((nb, N_AXES)),
+            exc,
+            np.zeros(nb, dtype=np.int64),
+            np.full(nb, PHASE_INDEX["excite"], dtype=np.int64),
+        )
+
+    def materialize(self) -> Plan:
+        c = self.chunk(0, self.n)
+        return Plan(self.name, self.rate_hz, *(getattr(c, f) for f in _FIELDS), filter_from=self.filter_from)
+
+
+AnyPlan = Plan | SegmentPlan | ExcitationPlan
+
+
+def _first_sample_of(piece_segments: tuple[_Segment, ...], rate_hz: float, phase: str) -> int:
+    """The first sample of the segments' sampling that belongs to a segment of ``phase``."""
+    starts = _starts(piece_segments)
+    j = next(i for i, s in enumerate(piece_segments) if s.phase == phase)
+    guess = max(0, math.floor(starts[j] * rate_hz) - 2)
+    m = np.arange(guess, guess + 6)
+    idx = np.searchsorted(starts, m / rate_hz + 1e-12, side="right") - 1
+    return int(m[np.argmax(idx >= j)])
+
+
+def _sampled_range(piece: _Piece, rate_hz: float, block: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum and maximum (6,) of the sampled position over the whole piece, a block at a time."""
+    lo, hi = np.full(N_AXES, np.inf), np.full(N_AXES, -np.inf)
+    for m0 in range(piece.first, piece.first + piece.n, block):
+        pos = _evaluate(piece.segments, piece.starts, rate_hz, m0, min(m0 + block, piece.first + piece.n))[0]
+        lo, hi = np.minimum(lo, pos.min(axis=0)), np.maximum(hi, pos.max(axis=0))
+    return lo, hi
+
+
+def _checked_scan(params: StageParams, rate_hz: float, start: np.ndarray, profile: ScanProfile) -> _Piece:
+    """The whole scan from ``start`` as one piece, refused (as ``scan_plan``) if it leaves the stroke."""
+    segs = tuple(_scan_segments(params, start, profile))
+    piece = _Piece(segs, 0, _sample_count(list(segs), rate_hz))
+    _check_stroke(params, *_sampled_range(piece, rate_hz))
+    return piece
+
+
 def synchronized_scan_plan(
     params: StageParams,
     rate_hz: float,
@@ -340,7 +589,7 @@ def synchronized_scan_plan(
     t_now: float,
     period_s: float,
     profile: ScanProfile | None = None,
-) -> Plan:
+) -> SegmentPlan:
     """The scan, its regions started on a grid of ``period_s`` of stage time, so that every scan
     sees the same time-locked (floor) disturbance, as the position-locked ones repeat anyway.
 
@@ -348,13 +597,18 @@ def synchronized_scan_plan(
     the step from ``start`` to the first region's run-up point, an ``idle`` hold there (at least
     ``SYNC_SETTLE_S``) until ``t_now + elapsed`` is a multiple of ``period_s``, then the regions of
     :func:`scan_plan`; ``filter_from`` is the first region's first ``accelerate`` sample (the loop
-    arms the filters there).
+    arms the filters there). Its samples are those of the concatenation of the approach (the scan
+    from ``start`` up to its first acceleration), ``idle_plan`` and the scan from the run-up point
+    from its first acceleration on, generated on demand (:class:`SegmentPlan`).
     """
-    approach = scan_plan(params, rate_hz, start, profile)
-    first = int(np.argmax(approach.phase == PHASE_INDEX["accelerate"]))
-    home = approach.reference[first]
-    regions = scan_plan(params, rate_hz, home, profile)
-    regions = _slice(regions, int(np.argmax(regions.phase == PHASE_INDEX["accelerate"])), None, "scan")
+    rate_hz = float(rate_hz)
+    profile = profile or ScanProfile()
+    approach = _checked_scan(params, rate_hz, start, profile)
+    first = _first_sample_of(approach.segments, rate_hz, "accelerate")
+    home = _evaluate(approach.segments, approach.starts, rate_hz, first, first + 1)[0][0]
+    regions = _checked_scan(params, rate_hz, home, profile)
+    r_first = _first_sample_of(regions.segments, rate_hz, "accelerate")
+    regions = _Piece(regions.segments, r_first, regions.n - r_first)
     steps = round(period_s * rate_hz)
     if steps and abs(steps - period_s * rate_hz) > 1e-6 * steps:
         raise ValueError(f"synchronized_scan_plan: period {period_s} s is not a whole number of samples")
@@ -363,9 +617,10 @@ def synchronized_scan_plan(
     settle = round(SYNC_SETTLE_S * rate_hz)
     if steps and wait < settle:  # let the approach settle before the filters are armed
         wait += steps * math.ceil((settle - wait) / steps)
-    parts = [_slice(approach, 0, first, "approach")] if first else []
+    pieces = [_Piece(approach.segments, 0, first)] if first else []
     if wait:
-        parts.append(idle_plan("sync", rate_hz, home, wait / rate_hz))
-    parts.append(regions)
-    plan = concatenate("scan", parts)
+        hold = _Segment(0.0, wait / rate_hz, "hold", "idle", 0, home.copy(), np.zeros(N_AXES))
+        pieces.append(_Piece((hold,), 0, wait))
+    pieces.append(regions)
+    plan = SegmentPlan("scan", rate_hz, tuple(pieces))
     return dataclasses.replace(plan, filter_from=plan.n - regions.n)
