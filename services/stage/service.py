@@ -409,11 +409,15 @@ class StageService:
                 else:
                     exp.stop_reason = exp.stop_reason or CANCELLED_RUNNING
                     exp.cancel.set()
-        for record in records:
-            self.publisher.finish(record)
+        if records:  # published without waiting here: a slow subscriber may hold the publisher
+            threading.Thread(target=self._publish_records, args=(records,), daemon=True).start()
         if cancelled:
             log.info("stage %s: cancelled %s", self.stage_id, ", ".join(c["experiment"] for c in cancelled))
         return {"ok": True, "cancelled": cancelled}
+
+    def _publish_records(self, records: list[dict]) -> None:
+        for record in records:
+            self.publisher.finish(record)
 
     def _design_mismatches(self, request: dict) -> list[str]:
         """Why a design result was not made for this stage (its axis set, the stage of its data)."""
