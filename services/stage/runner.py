@@ -56,8 +56,9 @@ __all__ = ["FmuError", "LoopBatch", "RunStats", "StageLoop", "filter_state_space
 BLOCK_SAMPLES = 2000  # the loop asks its plan for this many samples at a time (at least one batch)
 # Filter bank limits. A sample is one dense matrix-vector product whose rows and columns grow with the
 # bank's second-order sections (2 states each): (n + 18) x (n + 42), n = 2 sections + controller
-# states. At 5 kHz 192 sections (32 on each axis) cost 22 us per sample against 3.6 without filters,
-# 384 cost 248 us, more than the 200 us sample period (benchmarks/bench_stage_limits.py prints it).
+# states, so the cost grows with the square of the bank. Measured at 5 kHz (a loaded 2-core machine):
+# 3-4 us per sample without filters, 19-22 us with 192 sections (32 on each axis), 39-248 us with
+# 384, 334-350 us with 1,200: more than the 200 us sample period (benchmarks/bench_stage_limits.py).
 MAX_RESONANCES_PER_AXIS = 32
 MAX_STEP_MULADDS_PER_S = 1.2e9  # multiply-adds of the step per second of stage time: rate x rows x cols
 
