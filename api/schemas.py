@@ -293,3 +293,33 @@ class DeploymentPage(BaseModel):
     total: int
     limit: int
     offset: int
+
+
+class CancelOneIn(BaseModel):
+    """Cancel one experiment of the stage, queued or running, by its name."""
+
+    model_config = ConfigDict(extra="forbid")
+    experiment: str = Field(min_length=1, max_length=200, description="the experiment's name on the stage")
+
+
+class CancelAllIn(BaseModel):
+    """Cancel every queued experiment of the stage and the running one."""
+
+    model_config = ConfigDict(extra="forbid")
+    all: Literal[True]
+
+
+CancelIn = CancelOneIn | CancelAllIn
+
+
+class CancelledOut(BaseModel):
+    experiment: str
+    was: Literal["queued", "running"] = Field(description="its state when it was cancelled")
+
+
+class CancelOut(BaseModel):
+    """What the stage's ``cmd/cancel`` cancelled: queued ones have ended (``stopped``), the running
+    one stops before its next batch; each gets its end record on the bus."""
+
+    stage: str
+    cancelled: list[CancelledOut]

@@ -64,6 +64,16 @@ def overview(session, timeout_s: float) -> list[dict]:
     ]
 
 
+def send_cancel(session, stage_id: str, payload: dict, timeout_s: float) -> dict:
+    """Send ``cmd/cancel`` and return the stage's reply (``{"ok": true, "cancelled"}`` or ``{"ok":
+    false, "error"}``) unchanged; StageUnavailableError if nobody answers."""
+    key = bus.stage_cmd_key(stage_id, "cancel")
+    (answer,) = query_all(session, [key], payload, timeout_s)
+    if answer is None:
+        raise StageUnavailableError(f"stage {stage_id} did not answer {key} within {timeout_s} s")
+    return answer
+
+
 def send_filter(session, stage_id: str, payload: dict, timeout_s: float) -> dict:
     """Send ``cmd/filter`` and return the stage's reply (``{"ok": true, "filter"}`` or ``{"ok":
     false, "error"}``) unchanged; StageUnavailableError if nobody answers."""

@@ -305,3 +305,67 @@ def test_filter_banks_beyond_the_loops_limits_are_refused(stage):
         fast.install_filter(_bank(dict.fromkeys(AXES, 14)))
         rows, cols = fast._M.shape
         assert fast.step_muladds_per_s(84) == 20000.0 * rows * cols
+
+
+def test_cancel_through_the_rest_service(stage, tmp_path):
+    """``POST /stages/<id>/cancel`` of ``stagehil api serve`` (its own process, connected to this
+    stage over loopback) forwards to ``cmd/cancel``; the stage's refusal comes back as 409."""
+    import httpx
+    from api_helpers import start_api, stop_api
+
+    service, session, collector, _, gate = stage
+    api, port = start_api(
+        tmp_path / "data", tmp_path / "api.log", args=["--workers", "1", "--connect", service.listen[0]]
+    )
+    try:
+        http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
+        deadline = time.monotonic() + 60
+        while not any(e["id"] == STAGE for e in http.get("/stages").json()):
+            assert time.monotonic() < deadline, "the API does not see the stage"
+            time.sleep(0.3)
+        _start_held(session, gate, "rest-run", 60.0)
+        assert _cmd(session, "excite", {"spec": _spec(0.2), "experiment": "rest-q"})["ok"]
+        r = http.post(f"/stages/{STAGE}/cancel", json={"experiment": "rest-q"})
+        assert r.status_code == 200, r.text
+        assert r.json() == {"stage": STAGE, "cancelled": [{"experiment": "rest-q", "was": "queued"}]}
+        assert collector.wait_record("rest-q", 10)["error"] == CANCELLED_QUEUED
+        r = http.post(f"/stages/{STAGE}/cancel", json={"all": True})
+        assert r.json()["cancelled"] == [{"experiment": "rest-run", "was": "running"}], r.text
+        gate.open()
+        assert collector.wait_record("rest-run", 30)["error"] == CANCELLED_RUNNING
+        r = http.post(f"/stages/{STAGE}/cancel", json={"experiment": "rest-q"})
+        assert r.status_code == 409
+        assert r.json()["detail"] == "cancel: experiment 'rest-q' has already ended (stopped)"
+        assert http.post("/stages/nobody/cancel", json={"all": True}).status_code == 404
+        for bad in ({}, {"all": False}, {"experiment": ""}, {"experiment": "a", "all": True}):
+            assert http.post(f"/stages/{STAGE}/cancel", json=bad).status_code == 422, bad
+    finally:
+        gate.open()
+        stop_api(api)
+
+
+def test_a_flood_of_long_experiments_takes_what_the_bounds_allow(stage):
+    """40 peers ask for 600 s each at once: the stage takes two (1,200 s of its 1,300 s), refuses
+    the others naming a bound, and the queued one holds kilobytes; cancel-all ends them."""
+    service, session, collector, _, gate = stage
+    gate.names.update(f"flood-{i}" for i in range(40))
+    gate.hold("flood-0")
+    replies: dict[int, dict] = {}
+
+    def ask(i: int) -> None:
+        replies[i] = _cmd(session, "excite", {"spec": _spec(600.0), "experiment": f"flood-{i}"})
+
+    threads = [threading.Thread(target=ask, args=(i,)) for i in range(40)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    accepted = [i for i, r in replies.items() if r["ok"]]
+    assert len(replies) == 40 and len(accepted) == 2, replies
+    for r in replies.values():
+        if not r["ok"]:
+            assert "(max_queued_s)" in r["error"] or "(max_queued = 3)" in r["error"], r
+    assert all(e.plan.nbytes < 10_000 for e in service._active if e.state == "queued")
+    cancelled = _cancel_all_and_wait(session, collector, gate)
+    assert sorted(c["experiment"] for c in cancelled) == sorted(f"flood-{i}" for i in accepted)
+    assert _cmd(session, "status", {})["queued_s"] == 0.0

@@ -11,6 +11,9 @@ from stagehil.api import stages as zstages
 from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
 from stagehil.api.routes.designs import certified_result
 from stagehil.api.schemas import (
+    CancelAllIn,
+    CancelIn,
+    CancelOut,
     ClearIn,
     DeploymentOut,
     DeploymentPage,
@@ -34,6 +37,7 @@ StageIdPath = Annotated[
 ]
 JobIdPath = Annotated[str, PathParam(pattern=ID_PATTERNS["measurement"], description="measurement job id")]
 FILTER_TIMEOUT_S = 30.0  # the stage checks the exact closed loop before installing
+CANCEL_TIMEOUT_S = 10.0
 
 
 def _stage_key(stage_id: str) -> None:
@@ -169,6 +173,33 @@ def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> Deployment
     if not reply.get("ok"):
         raise HTTPException(409, str(reply.get("error")))
     return public_deployment(dep)
+
+
+@router.post(
+    "/{stage_id}/cancel",
+    response_model=CancelOut,
+    summary="Cancel an experiment on the stage (cmd/cancel), or all of them",
+    description=(
+        "A queued experiment ends at once, the running one before its next batch; both end `stopped` "
+        "with their end record. The stage's refusal (no such experiment queued or running, or it has "
+        "ended already) is passed through verbatim in `detail` (409)."
+    ),
+    responses={
+        **error(404, "the stage is not alive"),
+        **error(409, "refused by the stage (its message verbatim)"),
+        **error(503, "the stage did not answer"),
+    },
+)
+def cancel(stage_id: StageIdPath, body: CancelIn, svc: ServiceDep) -> CancelOut:
+    payload = {"all": True} if isinstance(body, CancelAllIn) else {"experiment": body.experiment}
+    _require_alive(svc, stage_id)
+    try:
+        reply = zstages.send_cancel(svc.session, stage_id, payload, CANCEL_TIMEOUT_S)
+    except zstages.StageUnavailableError as exc:
+        raise HTTPException(503, str(exc)) from None
+    if not reply.get("ok"):
+        raise HTTPException(409, str(reply.get("error")))
+    return CancelOut.model_validate({"stage": stage_id, "cancelled": reply.get("cancelled", [])})
 
 
 def public_deployment(dep: dict) -> DeploymentOut:
