@@ -423,3 +423,26 @@ def test_measure_cli_checks_its_output_before_measuring(rig, tmp_path):
     assert res.stderr.startswith("stagehil measure frd: error: ") and "does not exist" in res.stderr
     assert "Traceback" not in res.stderr
     assert len(query(session, bus.stage_cmd_key(STAGE, "status"))["history"]) == history  # nothing run
+
+
+@pytest.mark.slow
+def test_a_job_whose_stage_experiment_is_cancelled_ends_cancelled(rig, measured):
+    """Another peer cancels the experiment a job is running on the stage (``cmd/cancel``): the job
+    ends ``cancelled`` with the stage's reason, writes nothing, and the service takes the next job."""
+    session, root, _ = rig
+    reply = query(session, bus.measure_key(STAGE, "cmd/frd"), {"name": "cut"})
+    assert reply["ok"], reply
+    deadline = time.monotonic() + 60
+    while True:  # the job's first experiment running on the stage
+        current = query(session, bus.stage_cmd_key(STAGE, "status"))["current"]
+        if current is not None and current["id"].startswith("frd-"):
+            break
+        assert time.monotonic() < deadline, "the job's experiment did not start"
+        time.sleep(0.02)
+    cancelled = query(session, bus.stage_cmd_key(STAGE, "cancel"), {"experiment": current["id"]})
+    assert cancelled == {"ok": True, "cancelled": [{"experiment": current["id"], "was": "running"}]}
+    job = _wait_job(session, reply["job"], timeout=60)
+    assert job["state"] == "cancelled", job
+    reason = f"experiment {current['id']} on stage {STAGE} stopped: cancelled (cmd/cancel) during"
+    assert reason in job["error"]
+    assert not list((root / "data").glob("cut*"))

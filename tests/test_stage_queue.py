@@ -151,6 +151,10 @@ def test_the_queue_is_bounded_and_the_refusal_names_the_limit(stage):
         "error": "excite: refused: 3 experiments are queued already, this stage's limit (max_queued = 3); "
         "wait for them to run, or cancel some (cmd/cancel)",
     }
+    huge = {**_spec(0.2), "period_samples": 2**20 + 2, "periods": 1}  # a running one holds a period
+    refused = _cmd(session, "excite", {"spec": huge, "experiment": "qb-huge"})
+    assert not refused["ok"]
+    assert "limit of 1048576 samples per period (max_period_samples)" in refused["error"]
     refused = _cmd(session, "scan", {})  # every kind of experiment
     assert not refused["ok"] and "(max_queued = 3)" in refused["error"]
     status = _cmd(session, "status", {})
@@ -208,7 +212,7 @@ def test_cancel_a_queued_and_the_running_experiment(stage):
     """The running scan is cancelled mid-motion: ``stopped`` with its batches and record; a queued
     one ends at once; the scan queued behind them is planned again from where the stage stopped
     and runs complete (no jump, every region)."""
-    _, session, collector, client, gate = stage
+    service, session, collector, client, gate = stage
     results: dict[str, object] = {}
 
     def run(name: str) -> None:
@@ -251,9 +255,12 @@ def test_cancel_a_queued_and_the_running_experiment(stage):
     assert [b.seq for b in batches] == list(range(batches[0].seq, batches[0].seq + len(batches)))
     scan = results["cx-next"]
     assert not isinstance(scan, Exception), scan
+    replanned = next(e for e in service._history if e.id == "cx-next")
     last = batches[-1].data[-1]
     ref = slice(bus.COLUMNS.index("reference.x"), bus.COLUMNS.index("reference.x") + 6)
     assert scan.t[0] == pytest.approx(last[0] + 1 / RATE, abs=1e-9)  # stage time went on from there
+    assert replanned.t_start == pytest.approx(scan.t[0], abs=1e-9)  # planned again when it started
+    assert replanned.samples == scan.t.size == scan.record["samples"]
     assert np.max(np.abs(scan.data[0, ref] - last[ref])) < 1e-3  # from where it stopped: no jump
     constant = scan.phase == bus.PHASES.index("constant")
     assert sorted(set(scan.region[constant])) == list(range(1, 9))

@@ -39,7 +39,7 @@ from stagehil import bus, formats
 from stagehil.datafile import json_safe
 from stagehil.dataset import dataset_exists, dataset_name_reason
 from stagehil.measure.campaign import measure_dataset
-from stagehil.measure.client import StageClient
+from stagehil.measure.client import ExperimentEndedError, StageClient
 from stagehil.measure.comparison import describe
 from stagehil.measure.journal import JobJournal
 from stagehil.safefile import MAX_DEPTH, nesting_depth
@@ -237,6 +237,12 @@ class MeasureService:
                 self._notices.put(
                     bus.encode_json({"job": job.id, "kind": job.kind, "name": job.name, "path": job.path})
                 )
+            except ExperimentEndedError as exc:  # cancelled (cmd/cancel), stopped or failed on the stage
+                state = "cancelled" if exc.cancelled else "failed"
+                log.warning("job %s %s: %s", job.id, state, exc)
+                with self._lock:
+                    job.state, job.error = state, str(exc)
+                    self._persist(job)
             except Exception as exc:  # a failed measurement must not stop the service
                 log.exception("job %s failed", job.id)
                 with self._lock:

@@ -67,6 +67,7 @@ CANCELLED_RUNNING = "cancelled (cmd/cancel) during the experiment"
 SHUT_DOWN_RUNNING = "the stage was shut down during the experiment"
 MAX_EXCITATION = 1e-2  # default cap of a multisine's peak per axis (m or rad, error units)
 MAX_NAME_LENGTH = 200
+MAX_PERIOD_SAMPLES = 2**20  # longest multisine period (samples): a running excitation holds one period
 
 
 def closed_loop_radius(loop: StageLoop, bank: FilterBank) -> float:
@@ -278,6 +279,11 @@ class StageService:
         if abs(spec.rate_hz - self.loop.rate_hz) > 1e-9 * self.loop.rate_hz:
             raise ValueError(f"spec rate {spec.rate_hz} Hz differs from the loop rate {self.loop.rate_hz} Hz")
         self._check_length(spec.duration_s)
+        if spec.period_samples > MAX_PERIOD_SAMPLES:  # the running experiment holds one period
+            raise ValueError(
+                f"spec period_samples {spec.period_samples} is more than this stage's limit of "
+                f"{MAX_PERIOD_SAMPLES} samples per period (max_period_samples)"
+            )
         peak = np.max(np.abs(spec.period_signal()), axis=0)
         for axis, p in zip(spec.inputs, peak, strict=True):
             if not (math.isfinite(p) and p <= self.max_excitation):
