@@ -148,6 +148,7 @@ class StageLoop:
         self.rate_hz = rate
         self.h = 1.0 / rate
         self.controller: Controller = design_controller(self.params, rate, tuning)
+        self._controller_states = int(self.controller.state_space()[0].shape[0])
         if fmu_path is None:
             if params is not None and params.source is None:
                 raise ValueError("StageLoop: params without a source file; pass fmu_path for its FMU")
@@ -279,7 +280,7 @@ class StageLoop:
 
     def step_muladds_per_s(self, sections: int) -> float:
         """Multiply-adds per second of stage time of the loop's step with ``sections`` filter sections."""
-        n = 2 * sections + self.controller.state_space()[0].shape[0]
+        n = 2 * sections + self._controller_states
         return self.rate_hz * (n + 18) * (n + 42)
 
     @property
