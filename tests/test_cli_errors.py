@@ -86,6 +86,15 @@ def test_stage_run_refuses_a_non_positive_rate(capsys):
 
 
 @pytest.mark.parametrize(
+    ("flag", "value"),
+    [("--max-queued", "0"), ("--max-queued-s", "0.0"), ("--max-queued-s", "nan"), ("--max-queued-s", "inf")],
+)
+def test_stage_run_refuses_unusable_queue_bounds(capsys, flag, value):
+    code, err = _run(capsys, "stage", "run", "--id", "s1", flag, value)
+    assert code == 2 and err.startswith(f"stagehil stage run: error: {flag} ({value}) must be"), err
+
+
+@pytest.mark.parametrize(
     ("out", "fragment"),
     [("missing/dir/frd.npz", "does not exist"), ("frd.mat", "written as .npz")],
 )
