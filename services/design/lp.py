@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import clarabel
 import numpy as np
@@ -45,11 +45,23 @@ class ConeBlock:
 
 
 @dataclass(frozen=True)
+class LPBasis:
+    """An optimal simplex basis by row identity, to warm-start the next subproblem (same blocks,
+    nearby coefficients): per row block the indices of the rows at their bound, and the columns'
+    HiGHS statuses."""
+
+    at_bound: tuple[np.ndarray, ...]
+    columns: tuple
+
+
+@dataclass(frozen=True)
 class WorkingSet:
-    """Selected row indices per block (``rows``) and per cone block (``cones``)."""
+    """Selected row indices per block (``rows``) and per cone block (``cones``); ``basis``: the HiGHS
+    basis at the solution (None from Clarabel)."""
 
     rows: tuple[np.ndarray, ...]
     cones: tuple[np.ndarray, ...]
+    basis: LPBasis | None = None
 
     @property
     def size(self) -> int:
@@ -140,6 +152,7 @@ def _new_highs():
             os.close(saved)
         _highs_started = True
     h.setOptionValue("output_flag", False)
+    h.setOptionValue("presolve", "off")
     h.setOptionValue("primal_feasibility_tolerance", 1e-10)
     h.setOptionValue("dual_feasibility_tolerance", 1e-10)
     return h
@@ -149,16 +162,23 @@ class _HighsLP:
     """The working-set LP ``max c @ x, A x <= b`` in one HiGHS model: rows are only ever appended,
     so every re-solve warm-starts from the previous basis."""
 
-    def __init__(self, h, c: np.ndarray) -> None:
+    def __init__(self, h, c: np.ndarray, n_blocks: int) -> None:
         import highspy
 
+        self.hs = highspy
         self.h, self.n, self.inf = h, c.size, highspy.kHighsInf
         self.optimal = highspy.HighsModelStatus.kOptimal
         h.addVars(self.n, np.full(self.n, -self.inf), np.full(self.n, self.inf))
         h.changeColsCost(self.n, np.arange(self.n, dtype=np.int32), -np.asarray(c, dtype=float))
+        self.block = np.empty(0, dtype=np.intp)  # block of every model row, in model order
+        self.index = np.empty(0, dtype=np.intp)  # its index within the block
+        self.n_blocks = n_blocks
 
-    def add_rows(self, A: np.ndarray, b: np.ndarray) -> None:
+    def add_rows(self, A: np.ndarray, b: np.ndarray, block: np.ndarray, index: np.ndarray) -> None:
+        """Append rows ``A x <= b``; ``block``/``index`` name each row (its block and index there)."""
         k = b.size
+        self.block = np.concatenate([self.block, block])
+        self.index = np.concatenate([self.index, index])
         if k:
             starts = np.arange(0, k * self.n, self.n, dtype=np.int32)
             index = np.tile(np.arange(self.n, dtype=np.int32), k)
@@ -175,6 +195,30 @@ class _HighsLP:
             rows = self.h.getNumRow()
             raise SubproblemError(name, f"HiGHS: {name} on {rows} rows (working-set round {rounds})")
         return np.asarray(self.h.getSolution().col_value)
+
+    def basis(self) -> LPBasis:
+        """The current basis by row identity."""
+        b = self.h.getBasis()
+        basic = self.hs.HighsBasisStatus.kBasic
+        nonbasic = np.array([s != basic for s in b.row_status], dtype=bool)
+        at = tuple(self.index[nonbasic & (self.block == j)] for j in range(self.n_blocks))
+        return LPBasis(at, tuple(b.col_status))
+
+    def set_basis(self, basis: LPBasis) -> bool:
+        """Start from ``basis`` (an earlier model's, mapped onto these rows by identity); False (and a
+        cold start) if it does not fit this model."""
+        nonbasic = np.zeros(self.block.size, dtype=bool)
+        for j, idx in enumerate(basis.at_bound):
+            nonbasic |= (self.block == j) & np.isin(self.index, idx)
+        n_basic_cols = sum(s == self.hs.HighsBasisStatus.kBasic for s in basis.columns)
+        if len(basis.columns) != self.n or nonbasic.sum() != n_basic_cols:
+            return False
+        hb = self.hs.HighsBasis()
+        hb.col_status = list(basis.columns)
+        up, bs = self.hs.HighsBasisStatus.kUpper, self.hs.HighsBasisStatus.kBasic
+        hb.row_status = [up if v else bs for v in nonbasic.tolist()]
+        hb.valid = True
+        return self.h.setBasis(hb) == self.hs.HighsStatus.kOk
 
 
 def solve_subproblem(
@@ -217,7 +261,7 @@ def solve_subproblem(
         cone_mask.append(mask)
 
     highs = _new_highs() if not cones else None
-    lp = _HighsLP(highs, c) if highs is not None else None
+    lp = _HighsLP(highs, c, len(rows)) if highs is not None else None
     in_model = [np.zeros_like(mask) for mask in lin_mask]  # rows already in the HiGHS model
     settings = clarabel.DefaultSettings()
     settings.verbose = False
@@ -226,16 +270,21 @@ def solve_subproblem(
     for rounds in range(1, max_rounds + 1):
         if lp is not None:
             new = [mask & ~done for mask, done in zip(lin_mask, in_model, strict=True)]
+            idx = [np.flatnonzero(m) for m in new]
             lp.add_rows(
-                np.vstack([blk.A[m] for blk, m in zip(rows, new, strict=True)]),
-                np.concatenate([blk.b[m] for blk, m in zip(rows, new, strict=True)]),
+                np.vstack([blk.A[i] for blk, i in zip(rows, idx, strict=True)]),
+                np.concatenate([blk.b[i] for blk, i in zip(rows, idx, strict=True)]),
+                np.concatenate([np.full(i.size, j) for j, i in enumerate(idx)]),
+                np.concatenate(idx),
             )
             for done, mask in zip(in_model, lin_mask, strict=True):
                 done |= mask
+            if rounds == 1 and warm is not None and warm.basis is not None:
+                lp.set_basis(warm.basis)
             x = lp.solve(rounds)
             near = _settle(rows, lin_mask, cones, cone_mask, x, check_tol, window, stencil)
             if near is not None:
-                return SubproblemSolution(x, rounds, near)
+                return SubproblemSolution(x, rounds, replace(near, basis=lp.basis()))
             continue
         A_parts = [blk.A[mask] for blk, mask in zip(rows, lin_mask, strict=True)]
         b_parts = [blk.b[mask] for blk, mask in zip(rows, lin_mask, strict=True)]
