@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import TextIO
 
 import numpy as np
-import scipy.io
 from stagehil.axes import AXES
 from stagehil.safefile import (  # noqa: F401  (write_json_atomic, unwritable_reason: re-exported)
     unreadable_reason,
@@ -301,6 +300,8 @@ def _mat_uncompressed_size(path: Path, cap: int) -> None:
 def _check_mat_variables(path: Path, keys: Sequence[str], numeric: Sequence[str], cap: int) -> None:
     """Refuse, from the variable headers alone: too large a declared shape, a non-numeric class
     (e.g. MATLAB ``logical``) for the keys in ``numeric``, and huge cell arrays."""
+    import scipy.io  # imported here: ~0.1 s, only .mat files need it
+
     try:
         listing = scipy.io.whosmat(path)
     except Exception:
@@ -324,6 +325,8 @@ def _read_mat(path: Path, keys: Sequence[str], cap: int, numeric: Sequence[str])
     # damaged or non-MAT files; MATLAB v7.3 (HDF5) files raise NotImplementedError.
     _mat_uncompressed_size(path, cap)
     _check_mat_variables(path, keys, numeric, cap)
+    import scipy.io
+
     try:
         raw = scipy.io.loadmat(path, squeeze_me=True, variable_names=list(keys))
     except Exception as exc:
@@ -381,6 +384,8 @@ def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> str:
     if suffix_of(path) == ".npz":
         np.savez(buf, **arrays)
     else:
+        import scipy.io
+
         mat = {k: (np.array(v, dtype=object) if v.dtype.kind == "U" else v) for k, v in arrays.items()}
         scipy.io.savemat(buf, mat, do_compression=True)
     return write_atomic(path, buf.getvalue())

@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.signal
 from stagehil import formats
 from stagehil.filters import FilterBank, FrozenMap, _as_freq, _check_axes_seq, _check_axis_name
 
@@ -391,6 +390,8 @@ class FilterRunner:
         y = x.copy()
         if x.shape[0] == 0:
             return y
+        import scipy.signal  # imported here: ~0.3 s, and `stagehil design` reaches this module
+
         ns = self._ns
         for k in range(ns):
             row = self._sos[k]

@@ -17,9 +17,7 @@ import os
 import sys
 from dataclasses import dataclass, replace
 
-import clarabel
 import numpy as np
-import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -263,10 +261,14 @@ def solve_subproblem(
     highs = _new_highs() if not cones else None
     lp = _HighsLP(highs, c, len(rows)) if highs is not None else None
     in_model = [np.zeros_like(mask) for mask in lin_mask]  # rows already in the HiGHS model
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.presolve_enable = False
-    P = sp.csc_matrix((n_x, n_x))
+    if lp is None:  # imported here: scipy.sparse alone is ~0.1 s of a `stagehil design` start
+        import clarabel
+        import scipy.sparse as sp
+
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.presolve_enable = False
+        P = sp.csc_matrix((n_x, n_x))
     for rounds in range(1, max_rounds + 1):
         if lp is not None:
             new = [mask & ~done for mask, done in zip(lin_mask, in_model, strict=True)]

@@ -39,7 +39,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.fft
 from stagehil.bus import PHASES
 from stagehil.datafile import DataError, read_arrays
 from stagehil.design.metrics import fro_integral, scaling
@@ -342,6 +341,8 @@ class ScanPredictor:
 
     def filtered_error(self, bank: FilterBank | DiscreteFilterBank) -> tuple[np.ndarray, float]:
         """``(e1 (n, n_y), pad_s)``: the record's error with ``bank`` installed at its first sample."""
+        import scipy.fft  # imported here: only a spectra file with a scan record needs it
+
         rec = self.record
         dbank = _as_discrete(bank, rec.rate_hz)
         axes = tuple(a for a in dbank.axes if len(dbank.sections[a]))

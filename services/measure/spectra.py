@@ -33,7 +33,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import scipy.signal
 from stagehil.axes import AXES
 from stagehil.bus import PHASES
 from stagehil.spectra import Spectra
@@ -123,6 +122,8 @@ def _detrend(a: np.ndarray, detrend: str) -> np.ndarray:
     if detrend == "mean":
         return a - a.mean(axis=0)
     if detrend == "linear":
+        import scipy.signal  # imported here: ~0.3 s, and `stagehil design` reaches this module
+
         return scipy.signal.detrend(a, axis=0, type="linear")
     if detrend != "none":
         raise ValueError(f"unknown detrend {detrend!r}; use one of {DETRENDS}")
