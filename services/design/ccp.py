@@ -34,6 +34,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 from stagehil.design.lp import ConeBlock, RowBlock, SubproblemError, WorkingSet, solve_subproblem
@@ -70,6 +71,19 @@ class LoopConstraints:
     phi: np.ndarray  # basis (n_c, p_j)
     ws: np.ndarray  # |w_s| (n_c,)
     wu: np.ndarray | None  # |w_u| (n_c,), inf where not bounded; None without an upper bound (v_u)
+
+    @cached_property
+    def z0(self) -> np.ndarray:
+        """``z = 1 + G_jj`` without filter (rho = 0), (n_c,)."""
+        return 1.0 + self.g
+
+    @cached_property
+    def dz(self) -> np.ndarray:
+        """``dz/drho_j = G_jj phi`` as a real matrix (2 n_c, p_j): rows ``2i`` and ``2i + 1`` the real
+        and imaginary parts at point ``i``, so ``(dz @ rho_j).view(complex)`` is ``G_jj phi rho_j``
+        (a real matrix-vector product: BLAS, unlike complex @ real)."""
+        d = self.g[:, None] * self.phi
+        return np.stack([d.real, d.imag], axis=1).reshape(-1, d.shape[1])
 
     def with_points(self, idx: np.ndarray, other: LoopConstraints) -> LoopConstraints:
         """This loop with the points ``idx`` of ``other`` (same axis, finer grid) appended (not sorted:
@@ -124,6 +138,19 @@ def sensitivity_weights(
 
 
 @dataclass
+class _LoopRows:
+    """Linearization data of one loop, reused while the loop is unchanged: ``dz`` = dz/dx
+    (n_c, re/im, p_j) in scaled variables, the phase rows, and the gain rows at ``gain_at`` (the
+    bytes of the rho they were linearized at)."""
+
+    loop: LoopConstraints
+    dz: np.ndarray
+    phase: RowBlock
+    gain: RowBlock | None = None
+    gain_at: bytes | None = None
+
+
+@dataclass
 class DesignProblem:
     """Precomputed data of the CCP; pure arrays, no solver state."""
 
@@ -139,6 +166,9 @@ class DesignProblem:
     hf: tuple[HighFrequencyBound, ...] = ()  # design option hf_gain_max
     scale: np.ndarray = field(init=False)  # (p,) variable scaling: rho_scaled = rho * scale
     slices: tuple[slice, ...] = field(init=False)
+    # linearization caches: per loop (frd, axis) -> _LoopRows; the objective rows of the last rho_k
+    _row_cache: dict = field(init=False, default_factory=dict, repr=False)
+    _objective_cache: tuple | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
         sizes = [2 * len(a.f_hz) for a in self.axes]
@@ -167,16 +197,17 @@ class DesignProblem:
             fm1[:, a.index] = _cmv(phi, rho[sl])
         return self.X0 + self.A1 * fm1[:, None, :]
 
-    def gamma(self, rho: np.ndarray) -> float:
-        """The true objective: ``min_f ||X||_F^2`` or ``min_{f,e} ||X[e, :]||_1``."""
-        X = self.X(rho)
+    def gamma(self, rho: np.ndarray, X: np.ndarray | None = None) -> float:
+        """The true objective: ``min_f ||X||_F^2`` or ``min_{f,e} ||X[e, :]||_1`` (``X``: ``X(rho)``
+        if already computed)."""
+        X = self.X(rho) if X is None else X
         if self.objective == "frobenius":
             return float(np.min(np.sum(np.abs(X) ** 2, axis=(1, 2))))
         return float(np.min(np.sum(np.abs(X), axis=2)))
 
     def z(self, loop: LoopConstraints, rho: np.ndarray) -> np.ndarray:
         """``1 + G_jj F_j(rho)`` on the FRD grid, (n_c,)."""
-        return 1.0 + loop.g * (1.0 + _cmv(loop.phi, rho[self.slices[loop.axis]]))
+        return loop.z0 + (loop.dz @ rho[self.slices[loop.axis]]).view(np.complex128)
 
     def violation(self, rho: np.ndarray) -> str | None:
         """None if ``rho`` satisfies every true constraint, else a message naming the worst one."""
@@ -286,44 +317,36 @@ class DesignProblem:
         """
         n = self.n_rho
         inv = 1.0 / self.scale
-        gamma_ref = max(self.gamma(rho_k), 1e-300)
-        rows = [self._objective_rows(rho_k, inv, gamma_ref)]
+        key = rho_k.tobytes()
+        if self._objective_cache is None or self._objective_cache[0] != key:
+            X_k = self.X(rho_k)
+            gamma_ref = max(self.gamma(rho_k, X_k), 1e-300)
+            self._objective_cache = (key, gamma_ref, self._objective_rows(X_k, inv, gamma_ref))
+        _, gamma_ref, objective = self._objective_cache
+        rows = [objective]
         cones = []
         for loop in self.loops:
             sl = self.slices[loop.axis]
             name = self.axes[loop.axis].name
-            gphi = loop.g[:, None] * loop.phi * inv[sl][None, :]  # dz/dx (n_c, p_j)
-            z_k = self.z(loop, rho_k)
-            z0 = 1.0 + loop.g  # z at rho = 0 (x = 0)
-            u = np.conj(z_k) / np.abs(z_k)
-            rows.append(
-                _rows(
+            cached = self._loop_rows(loop, inv)
+            dz, z0 = cached.dz, loop.z0  # dz/dx (n_c, re/im, p_j); z at rho = 0 (x = 0)
+            if cached.gain_at != key:
+                z_k = self.z(loop, rho_k)
+                u = np.conj(z_k) / np.abs(z_k)
+                cached.gain = _rows(
                     f"gain {name} FRD {loop.frd}",
-                    -np.real(u[:, None] * gphi),
+                    _neg_real_product(u, dz),
                     np.real(u * z0) - loop.ws,
-                    n,
                     sl,
                     margin=True,
                     axis=name,
                 )
-            )
-            v = np.conj(z0) / np.abs(z0)
-            rows.append(
-                _rows(
-                    f"phase {name} FRD {loop.frd}",
-                    -np.real(v[:, None] * gphi),
-                    np.abs(z0),
-                    n,
-                    sl,
-                    margin=True,
-                    axis=name,
-                )
-            )
+                cached.gain_at = key
+            rows += [cached.gain, cached.phase]
             if loop.wu is not None:
                 keep = np.isfinite(loop.wu)
                 M = np.zeros((int(keep.sum()), 2, n + 1))
-                M[:, 0, sl] = np.real(gphi[keep])
-                M[:, 1, sl] = np.imag(gphi[keep])
+                M[:, :, sl] = dz[keep]
                 m = np.stack([np.real(z0[keep]), np.imag(z0[keep])], axis=1)
                 cones.append(
                     ConeBlock(
@@ -351,8 +374,24 @@ class DesignProblem:
         c[-1] = 1.0
         return c, rows, cones, gamma_ref
 
-    def _objective_rows(self, rho_k: np.ndarray, inv: np.ndarray, gamma_ref: float) -> RowBlock:
-        X_k = self.X(rho_k)
+    def _loop_rows(self, loop: LoopConstraints, inv: np.ndarray) -> _LoopRows:
+        """The cached rows of ``loop``: its scaled derivative and phase rows (independent of the
+        linearization point) and its latest gain rows; rebuilt when the loop gains points."""
+        cached = self._row_cache.get((loop.frd, loop.axis))
+        if cached is not None and cached.loop is loop:
+            return cached
+        sl = self.slices[loop.axis]
+        dz = loop.dz.reshape(-1, 2, sl.stop - sl.start) * inv[sl]
+        v = np.conj(loop.z0) / np.abs(loop.z0)
+        name = self.axes[loop.axis].name
+        phase = _rows(
+            f"phase {name} FRD {loop.frd}", _neg_real_product(v, dz), np.abs(loop.z0), sl, True, axis=name
+        )
+        cached = _LoopRows(loop, dz, phase)
+        self._row_cache[(loop.frd, loop.axis)] = cached
+        return cached
+
+    def _objective_rows(self, X_k: np.ndarray, inv: np.ndarray, gamma_ref: float) -> RowBlock:
         n = self.n_rho
         if self.objective == "frobenius":
             # gamma <= 2 Re<X_k, X0> - ||X_k||^2 + sum_j 2 Re(c_fj phi_j) rho_j,  c_fj = sum_e conj(X_k) A1
@@ -374,20 +413,30 @@ class DesignProblem:
                 block = np.real(ua[:, :, a.index, None] * phi[:, None, :]) * inv[sl]  # (n_o, n_e, p_j)
                 coef[:, sl] = block.reshape(-1, block.shape[-1])
         A = np.concatenate([-coef, np.full((const.size, 1), gamma_ref)], axis=1)
-        norm = np.linalg.norm(A, axis=1)
+        norm = _row_norms(A)
         return RowBlock("objective", A / norm[:, None], const / norm)
 
 
+def _neg_real_product(u: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``-Re(u[:, None] * D)`` for complex ``u`` (m,) and ``D`` given as real/imaginary parts
+    ``d`` (m, 2, k): (m, k)."""
+    return d[:, 1] * u.imag[:, None] - d[:, 0] * u.real[:, None]
+
+
+def _row_norms(A: np.ndarray) -> np.ndarray:
+    """Euclidean norm of every row of ``A`` (m, k), 1 for a zero row."""
+    norm = np.sqrt(np.einsum("ij,ij->i", A, A))
+    return np.where(norm > 0, norm, 1.0)
+
+
 def _rows(
-    name: str, coef: np.ndarray, b: np.ndarray, n: int, sl: slice, margin: bool, axis: str | None = None
+    name: str, coef: np.ndarray, b: np.ndarray, sl: slice, margin: bool, axis: str | None = None
 ) -> RowBlock:
-    """Normalized rows ``coef @ x[sl] <= b`` embedded in the full variable vector (n + 1 with gamma)."""
-    A = np.zeros((b.size, n + 1))
-    A[:, sl] = coef
-    norm = np.linalg.norm(A, axis=1)
-    norm = np.where(norm > 0, norm, 1.0)
+    """Normalized rows ``coef @ x[sl] <= b`` (``coef`` (m, width of sl)) of the variables
+    ``x = [rho_scaled, gamma]``."""
+    norm = _row_norms(coef)
     b_n = b / norm - (_MARGIN if margin else 0.0)
-    return RowBlock(name, A / norm[:, None], b_n, axis=axis)
+    return RowBlock(name, coef / norm[:, None], b_n, axis=axis, cols=sl)
 
 
 @dataclass(frozen=True)

@@ -22,13 +22,29 @@ import numpy as np
 
 @dataclass(frozen=True)
 class RowBlock:
-    """Linear rows ``A x <= b`` along one frequency grid; ``name`` identifies them in messages."""
+    """Linear rows ``A x[cols] <= b`` along one frequency grid; ``name`` identifies them in messages.
+
+    ``cols``: the variables the rows involve (e.g. one axis' parameters), so ``A`` holds only those
+    columns; None: all of ``x``."""
 
     name: str
-    A: np.ndarray  # (m, n_x)
+    A: np.ndarray  # (m, n_x), or (m, width of cols)
     b: np.ndarray  # (m,)
     keep_all: bool = False  # always in the working set (e.g. variable bounds)
     axis: str | None = None  # the designed axis these rows constrain (None: shared, e.g. objective)
+    cols: slice | None = None
+
+    def slack(self, x: np.ndarray) -> np.ndarray:
+        """``b - A x`` (m,): >= 0 where the rows hold."""
+        return self.b - self.A @ (x if self.cols is None else x[self.cols])
+
+    def dense(self, idx: np.ndarray, n_x: int) -> np.ndarray:
+        """Rows ``idx`` over all ``n_x`` variables, (len(idx), n_x)."""
+        if self.cols is None:
+            return self.A[idx]
+        out = np.zeros((idx.size, n_x))
+        out[:, self.cols] = self.A[idx]
+        return out
 
 
 @dataclass(frozen=True)
@@ -172,16 +188,26 @@ class _HighsLP:
         self.index = np.empty(0, dtype=np.intp)  # its index within the block
         self.n_blocks = n_blocks
 
-    def add_rows(self, A: np.ndarray, b: np.ndarray, block: np.ndarray, index: np.ndarray) -> None:
-        """Append rows ``A x <= b``; ``block``/``index`` name each row (its block and index there)."""
-        k = b.size
-        self.block = np.concatenate([self.block, block])
-        self.index = np.concatenate([self.index, index])
-        if k:
-            starts = np.arange(0, k * self.n, self.n, dtype=np.int32)
-            index = np.tile(np.arange(self.n, dtype=np.int32), k)
+    def add_rows(self, rows: list[RowBlock], idx: list[np.ndarray]) -> None:
+        """Append rows ``idx[j]`` of every block ``rows[j]`` (remembering each row's block and index)."""
+        self.block = np.concatenate([self.block, *(np.full(i.size, j) for j, i in enumerate(idx))])
+        self.index = np.concatenate([self.index, *idx])
+        values, cols, lengths, b = [], [], [], []
+        for blk, i in zip(rows, idx, strict=True):
+            if i.size:
+                A = blk.A[i]
+                span = np.arange(self.n)[blk.cols if blk.cols is not None else slice(None)]
+                values.append(A.ravel())
+                cols.append(np.tile(span.astype(np.int32), i.size))
+                lengths.append(np.full(i.size, span.size))
+                b.append(blk.b[i])
+        if b:
+            lengths = np.concatenate(lengths)
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int32)
+            b = np.concatenate(b)
+            k, nnz = b.size, int(lengths.sum())
             self.h.addRows(
-                k, np.full(k, -self.inf), b, k * self.n, starts, index, np.ascontiguousarray(A).ravel()
+                k, np.full(k, -self.inf), b, nnz, starts, np.concatenate(cols), np.concatenate(values)
             )
 
     def solve(self, rounds: int) -> np.ndarray:
@@ -244,9 +270,9 @@ def solve_subproblem(
     lin_mask = []
     for j, blk in enumerate(rows):
         mask = np.zeros(blk.b.size, dtype=bool)
-        mask[
-            np.arange(blk.b.size) if blk.keep_all else _pick(blk.b - blk.A @ x_current, k_smallest, window)
-        ] = True
+        mask[np.arange(blk.b.size) if blk.keep_all else _pick(blk.slack(x_current), k_smallest, window)] = (
+            True
+        )
         if warm is not None and j < len(warm.rows):
             mask[warm.rows[j]] = True
         lin_mask.append(mask)
@@ -272,13 +298,7 @@ def solve_subproblem(
     for rounds in range(1, max_rounds + 1):
         if lp is not None:
             new = [mask & ~done for mask, done in zip(lin_mask, in_model, strict=True)]
-            idx = [np.flatnonzero(m) for m in new]
-            lp.add_rows(
-                np.vstack([blk.A[i] for blk, i in zip(rows, idx, strict=True)]),
-                np.concatenate([blk.b[i] for blk, i in zip(rows, idx, strict=True)]),
-                np.concatenate([np.full(i.size, j) for j, i in enumerate(idx)]),
-                np.concatenate(idx),
-            )
+            lp.add_rows(rows, [np.flatnonzero(m) for m in new])
             for done, mask in zip(in_model, lin_mask, strict=True):
                 done |= mask
             if rounds == 1 and warm is not None and warm.basis is not None:
@@ -288,7 +308,7 @@ def solve_subproblem(
             if near is not None:
                 return SubproblemSolution(x, rounds, replace(near, basis=lp.basis()))
             continue
-        A_parts = [blk.A[mask] for blk, mask in zip(rows, lin_mask, strict=True)]
+        A_parts = [blk.dense(np.flatnonzero(mask), n_x) for blk, mask in zip(rows, lin_mask, strict=True)]
         b_parts = [blk.b[mask] for blk, mask in zip(rows, lin_mask, strict=True)]
         n_lin = sum(a.shape[0] for a in A_parts)
         cone_types: list = [clarabel.NonnegativeConeT(n_lin)] if n_lin else []
@@ -328,13 +348,13 @@ def _settle(
     set (the rows near activity at ``x``), else None."""
     added = 0
     for blk, mask in zip(rows, lin_mask, strict=True):
-        added += _add(mask, _violated(blk.A @ x - blk.b, check_tol))
+        added += _add(mask, _violated(-blk.slack(x), check_tol))
     for blk, mask in zip(cones, cone_mask, strict=True):
         added += _add(mask, _violated(-_cone_slack(blk, x), check_tol))
     if added:
         return None
     near = tuple(
-        _widen(np.flatnonzero(mask & (blk.b - blk.A @ x < window)), blk.b.size, stencil)
+        _widen(np.flatnonzero(mask & (blk.slack(x) < window)), blk.b.size, stencil)
         for blk, mask in zip(rows, lin_mask, strict=True)
     )
     near_c = tuple(
