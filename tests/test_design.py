@@ -259,8 +259,8 @@ def test_unstable_certificate_falls_back_to_no_filter(example, config, monkeypat
 
     real = engine.certify_bank
 
-    def rejecting(frds, bank):
-        cert = real(frds, bank)
+    def rejecting(frds, bank, *rest):
+        cert = real(frds, bank, *rest)
         if any(r.rho1 or r.rho2 for rs in bank.filters.values() for r in rs):
             return dataclasses.replace(cert, verdict="unstable", reason="rejected for the test")
         return cert

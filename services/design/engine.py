@@ -33,7 +33,7 @@ from stagehil.design.config import ConfigError, DesignConfig
 from stagehil.design.initial import initial_filters
 from stagehil.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
 from stagehil.design.resonances import inverse_disturbance_spectrum, select_resonances
-from stagehil.design.stability import StabilityCertificate, certify_response, worst_of
+from stagehil.design.stability import StabilityCertificate, certify_response, unresolved_intervals, worst_of
 from stagehil.design.timedomain import ScanPredictor, ScanRecord, TimeDomainPrediction
 from stagehil.filters import FilterBank, Resonance, resonant_basis
 from stagehil.frd import FRD, interpolate_response
@@ -273,10 +273,13 @@ def low_frequency_extension(frd: FRD, points: int = 200) -> tuple[np.ndarray, np
     return f, g0[None, :, :] * ((frd.freq_hz[0] / f) ** 2)[:, None, None]
 
 
-def certify_bank(frds: Sequence[FRD], bank: FilterBank) -> StabilityCertificate:
+def certify_bank(
+    frds: Sequence[FRD], bank: FilterBank, unresolved: Sequence[dict] | None = None
+) -> StabilityCertificate:
     """Worst-case certificate over every FRD: each on its measured lines plus points across the
     filter peaks, refined adaptively (``stability.certify_response``) and, where the data allow,
-    extended below the lowest line (``low_frequency_extension``)."""
+    extended below the lowest line (``low_frequency_extension``). ``unresolved``: per FRD its
+    ``stability.unresolved_intervals`` (data only: computed once when certifying several banks)."""
     certs = []
     resonances = [r for res in bank.filters.values() for r in res]
     for i, frd in enumerate(frds):
@@ -292,6 +295,7 @@ def certify_bank(frds: Sequence[FRD], bank: FilterBank) -> StabilityCertificate:
             frd.axes,
             grid_hz=certification_grid(frd, resonances),
             extend_below=extend,
+            unresolved=None if unresolved is None else unresolved[i],
         )
         if len(frds) > 1:
             cert = cert.with_note(f"FRD {i} ({frd.source})")
@@ -381,13 +385,16 @@ def prepare(frds: Sequence[FRD], spectra: Spectra, config: DesignConfig) -> Prep
     )
 
 
+Certify = Callable[[FilterBank], StabilityCertificate]  # certify_bank on the design's FRDs
+
+
 def _certified_fallback(
-    frds: Sequence[FRD], prep: PreparedDesign, result: CCPResult, rejected: StabilityCertificate
+    certify: Certify, prep: PreparedDesign, result: CCPResult, rejected: StabilityCertificate
 ) -> tuple[FilterBank, StabilityCertificate]:
     """The latest earlier iterate certified ``stable``, or no filter (``rho = 0``, the baseline loop,
     stable by assumption) with ``result`` marked failed. Updates ``result.rho`` and its message."""
     for rho in reversed(result.history[:-1]):
-        cert = certify_bank(frds, prep.bank(rho))
+        cert = certify(prep.bank(rho))
         if cert.verdict == "stable":
             result.message += (
                 f"; the last iterate failed the MIMO certificate ({rejected.reason}), returned an earlier one"
@@ -400,7 +407,7 @@ def _certified_fallback(
         f"; no iterate passed the MIMO certificate (last: {rejected.reason}); returning no filter (rho = 0)"
     )
     bank = prep.bank(result.rho)
-    return bank, certify_bank(frds, bank)
+    return bank, certify(bank)
 
 
 def step_solver(solver: str) -> StepSolver | None:
@@ -420,7 +427,7 @@ def step_solver(solver: str) -> StepSolver | None:
 
 
 def _accept_by_time_domain(
-    frds: Sequence[FRD], prep: PreparedDesign, result: CCPResult, predictor: ScanPredictor
+    certify: Certify, prep: PreparedDesign, result: CCPResult, predictor: ScanPredictor
 ) -> tuple[FilterBank, StabilityCertificate, TimeDomainPrediction, list[float | None]]:
     """Iterate acceptance by the time-domain prediction (``stagehil.design.acceptance``); updates
     ``result.rho`` and its message."""
@@ -431,14 +438,12 @@ def _accept_by_time_domain(
         history, current = [*history, result.rho], len(history)
     idx = candidate_indices(len(history), current)
     zero = np.zeros(prep.problem.n_rho)
-    choice = choose_by_time_domain(
-        predictor, [prep.bank(history[i]) for i in idx], lambda b: certify_bank(frds, b), prep.bank(zero)
-    )
+    choice = choose_by_time_domain(predictor, [prep.bank(history[i]) for i in idx], certify, prep.bank(zero))
     figs = ", ".join("-" if f is None else f"{f:.1f} %" for f in choice.figures)
     if choice.index < 0:
         result.rho = zero
         result.message += f"; time-domain acceptance: {choice.note} (candidates {figs})"
-        cert = certify_bank(frds, choice.bank)
+        cert = certify(choice.bank)
     else:
         result.rho = history[idx[choice.index]]
         result.message += (
@@ -477,13 +482,18 @@ def design(
         step=step,
     )
     optimized = prep.bank(result.rho)
-    cert_opt = certify_bank(frds, optimized)
+    unresolved = [unresolved_intervals(frd.freq_hz, frd.response, frd.axes) for frd in frds]
+
+    def certify(bank: FilterBank) -> StabilityCertificate:
+        return certify_bank(frds, bank, unresolved)
+
+    cert_opt = certify(optimized)
     if cert_opt.verdict == "unstable":
-        optimized, cert_opt = _certified_fallback(frds, prep, result, cert_opt)
+        optimized, cert_opt = _certified_fallback(certify, prep, result, cert_opt)
     td, candidates, td_initial = None, None, None
     if record is not None:
         predictor = ScanPredictor(record, frds[0], spectra.freq_hz, config.scaling)
-        optimized, cert_opt, td, candidates = _accept_by_time_domain(frds, prep, result, predictor)
+        optimized, cert_opt, td, candidates = _accept_by_time_domain(certify, prep, result, predictor)
         with contextlib.suppress(ValueError):  # no decaying response: the initial filters are unstable
             td_initial = predictor.predict(prep.initial)
     metrics = {
@@ -493,7 +503,7 @@ def design(
     if result.projection is not None:
         metrics["projected"] = prep.evaluate(prep.bank(result.projection.rho), axes)
     metrics["optimized"] = prep.evaluate(optimized, axes)
-    stability = {"initial": certify_bank(frds, prep.initial), "optimized": cert_opt}
+    stability = {"initial": certify(prep.initial), "optimized": cert_opt}
     constraints = {
         "initial": prep.problem.worst_ratios(prep.rho0),
         "optimized": prep.problem.worst_ratios(result.rho),

@@ -346,6 +346,15 @@ def _factor(G: np.ndarray, Fd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     return T, M, np.linalg.det(M)
 
 
+def _loop_det(G: np.ndarray, Fd: np.ndarray, det_ig: np.ndarray) -> np.ndarray:
+    """``det(I + T diag(F - 1))`` per frequency (n_f,) as ``det(I + G diag F) / det(I + G)``, from
+    ``I + G F = (I + G)(I + T(F - I))``: one LU per frequency instead of a solve and an LU.
+    ``G`` (n_f, n, n), ``Fd`` (n_f, n), ``det_ig`` = ``det(I + G)`` (n_f,)."""
+    eye = np.eye(G.shape[1], dtype=np.complex128)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.linalg.det(eye + G * Fd[:, None, :]) / det_ig
+
+
 def _check_options(**opts: float) -> None:
     for name, val in opts.items():
         if name == "min_distance_tol":
@@ -429,6 +438,7 @@ def certify_response(
     *,
     grid_hz: np.ndarray | None = None,
     extend_below: tuple[float, Callable[[np.ndarray], np.ndarray]] | None = None,
+    unresolved: dict[int, tuple[str, float]] | None = None,
     max_refine_points: int = MAX_REFINE_POINTS,
     max_refine_rounds: int = MAX_REFINE_ROUNDS,
     t_small: float = 0.1,
@@ -445,7 +455,9 @@ def certify_response(
     the filter diagonal (len(f), n) at any frequencies (``F`` is known exactly). ``grid_hz``: extra
     starting points inside the band (e.g. across the filter peaks); between lines ``G`` is
     interpolated (``stagehil.frd.interpolate_response``). ``extend_below = (f_start_hz, model)``
-    continues the band down to ``f_start_hz`` with ``G = model(f)`` (trusted as resolved). Every grid
+    continues the band down to ``f_start_hz`` with ``G = model(f)`` (trusted as resolved).
+    ``unresolved``: :func:`unresolved_intervals` of these lines with ``data_phase_step`` if already
+    computed (it depends on the data alone: one FRD certified with several banks). Every grid
     interval where the phase of ``det`` steps by ``max_phase_step`` or more, or ``|det|`` or some
     ``F_k`` changes by a factor > 2, is bisected (geometric midpoint) until none does, at most
     ``max_refine_rounds`` rounds and ``max_refine_points`` new points. Other parameters: :func:`certify`.
@@ -519,10 +531,13 @@ def certify_response(
     Ga = Gf.copy()
     if (~is_line).any():
         Ga[~is_line] = G_alt(f[~is_line])
-    unresolved = unresolved_intervals(lines_hz, G, names, data_phase_step=data_phase_step)
+    if unresolved is None:
+        unresolved = unresolved_intervals(lines_hz, G, names, data_phase_step=data_phase_step)
     bad_lines = np.array(sorted(unresolved), dtype=int)
     added = 0
-    d = _factor(Gf, Fd)[2]
+    eye = np.eye(n, dtype=np.complex128)
+    det_ig = np.linalg.det(eye + Gf)
+    d = _loop_det(Gf, Fd, det_ig)
     for _ in range(max_refine_rounds):
         inside = _inside_unresolved(f, lines_hz, bad_lines)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -539,8 +554,10 @@ def certify_response(
         mids = np.where(lo > 0, np.sqrt(lo * np.maximum(hi, lo)), 0.5 * (lo + hi))
         order = np.argsort(np.concatenate([f, mids]), kind="stable")
         G_m, F_m = G_of(mids), F_of(mids)
+        dig_m = np.linalg.det(eye + G_m)
         f = np.concatenate([f, mids])[order]
-        d = np.concatenate([d, _factor(G_m, F_m)[2]])[order]  # det only at the new points
+        d = np.concatenate([d, _loop_det(G_m, F_m, dig_m)])[order]  # det only at the new points
+        det_ig = np.concatenate([det_ig, dig_m])[order]
         Gf = np.concatenate([Gf, G_m])[order]
         Fd = np.concatenate([Fd, F_m])[order]
         Ga = np.concatenate([Ga, G_alt(mids)])[order]
@@ -556,7 +573,7 @@ def certify_response(
     d_alt = d.copy()  # lines are measured: no interpolation uncertainty there
     between = ~is_line
     if between.any():
-        d_alt[between] = _factor(Ga[between], Fd[between])[2]
+        d_alt[between] = _loop_det(Ga[between], Fd[between], np.linalg.det(eye + Ga[between]))
     return _assess(
         f,
         Gf,
@@ -573,6 +590,7 @@ def certify_response(
         () if lo_model is None else (f"G extrapolated below {_fmt_hz(lines_hz[0])}, where T ~ I",),
         d_alt=d_alt,
         d=d,
+        det_ig=det_ig,
     )
 
 
@@ -602,9 +620,11 @@ def _assess(
     notes: tuple[str, ...],
     d_alt: np.ndarray | None = None,
     d: np.ndarray | None = None,
+    det_ig: np.ndarray | None = None,
 ) -> StabilityCertificate:
     """The verdict and its numbers on the final grid ``f`` (``line_idx``: grid indices of the lines;
-    ``d_alt``: ``det`` with a second interpolant of ``G``, whose distance is the uncertainty)."""
+    ``d_alt``: ``det`` with a second interpolant of ``G``, whose distance is the uncertainty; ``d``
+    and ``det_ig``: ``det(I + T(F - I))`` and ``det(I + G)`` on ``f`` if already computed)."""
     n = G.shape[1]
     band = (float(f[0]), float(f[-1]))
     # SISO sensitivity peaks: max_w |1 / (1 + G_kk F_k)|
@@ -624,7 +644,8 @@ def _assess(
         notes=notes,
     )
     eye = np.eye(n, dtype=np.complex128)
-    det_ig = np.linalg.det(eye + G)
+    if det_ig is None:
+        det_ig = np.linalg.det(eye + G)
     scale = np.prod(np.linalg.norm(eye + G, axis=2), axis=1)  # Hadamard bound on |det(I + G)|
     sing = ~(np.abs(det_ig) > 1e-13 * scale)
     if sing.any():
@@ -641,7 +662,7 @@ def _assess(
         )
         return explained(cert)
     if d is None:
-        d = _factor(G, Fd)[2]
+        d = _loop_det(G, Fd, det_ig)
     absd = np.abs(d)
     i_min = int(np.argmin(absd))
     min_dist, min_dist_hz = float(absd[i_min]), float(f[i_min])
