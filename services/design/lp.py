@@ -176,7 +176,7 @@ class _HighsLP:
     """The working-set LP ``max c @ x, A x <= b`` in one HiGHS model: rows are only ever appended,
     so every re-solve warm-starts from the previous basis."""
 
-    def __init__(self, h, c: np.ndarray, n_blocks: int) -> None:
+    def __init__(self, h, c: np.ndarray, sizes: list[int]) -> None:
         import highspy
 
         self.hs = highspy
@@ -186,7 +186,7 @@ class _HighsLP:
         h.changeColsCost(self.n, np.arange(self.n, dtype=np.int32), -np.asarray(c, dtype=float))
         self.block = np.empty(0, dtype=np.intp)  # block of every model row, in model order
         self.index = np.empty(0, dtype=np.intp)  # its index within the block
-        self.n_blocks = n_blocks
+        self.offset = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)  # block j: rows offset[j]...
 
     def add_rows(self, rows: list[RowBlock], idx: list[np.ndarray]) -> None:
         """Append rows ``idx[j]`` of every block ``rows[j]`` (remembering each row's block and index)."""
@@ -225,15 +225,21 @@ class _HighsLP:
         b = self.h.getBasis()
         basic = self.hs.HighsBasisStatus.kBasic
         nonbasic = np.array([s != basic for s in b.row_status], dtype=bool)
-        at = tuple(self.index[nonbasic & (self.block == j)] for j in range(self.n_blocks))
+        at = tuple(self.index[nonbasic & (self.block == j)] for j in range(self.offset.size - 1))
         return LPBasis(at, tuple(b.col_status))
 
     def set_basis(self, basis: LPBasis) -> bool:
         """Start from ``basis`` (an earlier model's, mapped onto these rows by identity); False (and a
         cold start) if it does not fit this model."""
-        nonbasic = np.zeros(self.block.size, dtype=bool)
+        sizes = np.diff(self.offset)
+        if len(basis.at_bound) != sizes.size or any(
+            idx.size and idx.max() >= size for idx, size in zip(basis.at_bound, sizes, strict=True)
+        ):
+            return False
+        at = np.zeros(int(self.offset[-1]), dtype=bool)  # every row of every block, by global id
         for j, idx in enumerate(basis.at_bound):
-            nonbasic |= (self.block == j) & np.isin(self.index, idx)
+            at[self.offset[j] + idx] = True
+        nonbasic = at[self.offset[self.block] + self.index]
         n_basic_cols = sum(s == self.hs.HighsBasisStatus.kBasic for s in basis.columns)
         if len(basis.columns) != self.n or nonbasic.sum() != n_basic_cols:
             return False
@@ -285,7 +291,7 @@ def solve_subproblem(
         cone_mask.append(mask)
 
     highs = _new_highs() if not cones else None
-    lp = _HighsLP(highs, c, len(rows)) if highs is not None else None
+    lp = _HighsLP(highs, c, [blk.b.size for blk in rows]) if highs is not None else None
     in_model = [np.zeros_like(mask) for mask in lin_mask]  # rows already in the HiGHS model
     if lp is None:  # imported here: scipy.sparse alone is ~0.1 s of a `stagehil design` start
         import clarabel
@@ -347,18 +353,19 @@ def _settle(
     """Add the rows and cones ``x`` violates to the working set; if there are none, the final working
     set (the rows near activity at ``x``), else None."""
     added = 0
-    for blk, mask in zip(rows, lin_mask, strict=True):
-        added += _add(mask, _violated(-blk.slack(x), check_tol))
-    for blk, mask in zip(cones, cone_mask, strict=True):
-        added += _add(mask, _violated(-_cone_slack(blk, x), check_tol))
+    slacks = [blk.slack(x) for blk in rows]
+    cone_slacks = [_cone_slack(blk, x) for blk in cones]
+    for slack, mask in zip(slacks, lin_mask, strict=True):
+        added += _add(mask, _violated(-slack, check_tol))
+    for slack, mask in zip(cone_slacks, cone_mask, strict=True):
+        added += _add(mask, _violated(-slack, check_tol))
     if added:
         return None
     near = tuple(
-        _widen(np.flatnonzero(mask & (blk.slack(x) < window)), blk.b.size, stencil)
-        for blk, mask in zip(rows, lin_mask, strict=True)
+        _widen(np.flatnonzero(mask & (slack < window)), slack.size, stencil)
+        for slack, mask in zip(slacks, lin_mask, strict=True)
     )
     near_c = tuple(
-        np.flatnonzero(mask & (_cone_slack(blk, x) < window))
-        for blk, mask in zip(cones, cone_mask, strict=True)
+        np.flatnonzero(mask & (slack < window)) for slack, mask in zip(cone_slacks, cone_mask, strict=True)
     )
     return WorkingSet(near, near_c)
