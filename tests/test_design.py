@@ -439,3 +439,22 @@ def test_highs_and_clarabel_working_sets_agree(example, config, monkeypatch):
     monkeypatch.setattr(lp, "_new_highs", lambda: None)
     clar = [_solve_step(problem, rho, None)[0][-1] for rho in (res.ccp.history[0], res.ccp.history[-1])]
     np.testing.assert_allclose(highs, clar, rtol=1e-6)
+
+
+def test_worst_margin_flags_what_the_margins_flag(example, config):
+    """The check grids' fast worst ratio (phase evaluated only where it can exceed 1) equals the
+    largest of the full ``margins`` wherever that exceeds 1, and stays <= 1 elsewhere."""
+    frd, spectra = example
+    prep = prepare([frd], spectra, config)
+    problem = prep.problem
+    violated = 0
+    for scale in (1.0, 3.0, 10.0, -2.0):
+        rho = scale * prep.rho0
+        for check in problem.checks:
+            full = np.max(np.stack(list(problem.margins(check, rho).values())), axis=0)
+            fast = problem.worst_margin(check, rho)
+            over = full > 1.0
+            np.testing.assert_array_equal(fast > 1.0, over)
+            np.testing.assert_allclose(fast[over], full[over], rtol=1e-15)
+            violated += int(over.sum())
+    assert violated > 0  # the scaled banks do violate the constraints somewhere

@@ -261,13 +261,28 @@ class DesignProblem:
             out["v_u"] = np.abs(z) / loop.wu
         return out
 
+    def worst_margin(self, loop: LoopConstraints, rho: np.ndarray) -> np.ndarray:
+        """The largest of the :meth:`margins` ratios per point (n_c,) where it exceeds 1; elsewhere a
+        value <= 1 (the phase ratio, the slowest, is evaluated only where it can exceed 1:
+        ``|angle(z / (1 + G))| > 90 deg`` iff ``Re(conj(1 + G) z) < 0``)."""
+        z = self.z(loop, rho)
+        mag = np.abs(z)
+        worst = loop.ws / np.maximum(mag, 1e-300)
+        if loop.wu is not None:
+            worst = np.maximum(worst, mag / loop.wu)
+        back = np.flatnonzero(np.real(np.conj(loop.z0) * z) < 0)
+        if back.size:
+            phase = np.abs(np.angle(z[back] / loop.z0[back])) / (0.5 * math.pi)
+            worst[back] = np.maximum(worst[back], phase)
+        return worst
+
     def add_violated_points(self, rho: np.ndarray, tol: float = 1e-9, stencil: int = 1) -> int:
         """Check ``rho`` on the finer ``checks`` grids; add every violated point (the peak of each
         violation bump and ``stencil`` neighbours) to ``loops``. Returns the number added."""
         added = 0
         loops = list(self.loops)
         for j, check in enumerate(self.checks):
-            worst = np.max(np.stack(list(self.margins(check, rho).values())), axis=0)
+            worst = self.worst_margin(check, rho)
             bad = worst > 1.0 + tol
             if not bad.any():
                 continue
