@@ -143,14 +143,24 @@ def _check_frds(frds: Sequence[FRD]) -> None:
 def _check_baseline_invertible(
     freq_hz: np.ndarray, G: np.ndarray, source: str, max_condition: float = 1e12
 ) -> None:
-    """Refuse ``G`` (n_f, n, n) where ``I + G`` is singular: ``S0 = (I + G)^-1`` and ``D`` need it."""
-    cond = np.linalg.cond(np.eye(G.shape[1]) + G)
+    """Refuse ``G`` (n_f, n, n) where ``I + G`` is singular: ``S0 = (I + G)^-1`` and ``D`` need it.
+
+    The 2-norm condition number (an SVD per line) is computed only where the cheap upper bound
+    ``||A||_F ||A^-1||_F`` (``A = I + G``) does not already keep it below half the limit."""
+    A = np.eye(G.shape[1]) + G
+    try:
+        with np.errstate(all="ignore"):
+            bound = np.linalg.norm(A, axis=(1, 2)) * np.linalg.norm(np.linalg.inv(A), axis=(1, 2))
+        suspect = np.flatnonzero(~(bound < 0.5 * max_condition))
+    except np.linalg.LinAlgError:  # exactly singular somewhere
+        suspect = np.arange(A.shape[0])
+    cond = np.linalg.cond(A[suspect]) if suspect.size else np.empty(0)
     bad = np.flatnonzero(~(cond < max_condition))
     if bad.size:
-        i = int(bad[0])
+        i = int(suspect[bad[0]])
         raise DataError(
             f"{source}: I + G is singular at {freq_hz[i]} Hz (spectra line {i}, condition number "
-            f"{cond[i]:.3g}): the baseline loop must be stable, S0 = (I + G)^-1 finite"
+            f"{cond[bad[0]]:.3g}): the baseline loop must be stable, S0 = (I + G)^-1 finite"
         )
 
 
