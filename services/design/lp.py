@@ -1,5 +1,5 @@
-"""One convex subproblem of the CCP, solved on a working set of rows (HiGHS dual simplex for a
-pure LP, Clarabel when there are cones).
+"""One convex subproblem of the CCP, solved on a working set of rows (HiGHS simplex on the LP's
+dual for a pure LP, Clarabel when there are cones).
 
 The subproblem is ``maximize c @ x`` subject to linear rows ``A x <= b`` (grouped in blocks that
 run along a frequency grid) and optional second-order cones ``||M_i x - m_i||_2 <= r_i`` (2-D,
@@ -7,9 +7,10 @@ one per frequency). Most rows are far from active, so the problem is solved on a
 set (the rows nearest to activity at the current point, plus local minima of their slack along
 frequency); the solution is then checked against *every* row and the violated ones are added
 until none is violated. The result is the optimum of the full problem. A pure LP (no cones) is
-solved with HiGHS's dual simplex, the added rows appended to the same model so each round starts
-from the previous basis; with cones (``v_u``, ``hf_gain_max``) Clarabel solves every round.
-"""
+solved by HiGHS as its dual (one row per variable, a column per working-set row), the added rows
+appended to the same model so each round continues from the previous basis, and each CCP step
+starts from the previous step's optimal basis (``WorkingSet.basis``); with cones (``v_u``,
+``hf_gain_max``) Clarabel solves every round."""
 
 from __future__ import annotations
 
@@ -173,8 +174,12 @@ def _new_highs():
 
 
 class _HighsLP:
-    """The working-set LP ``max c @ x, A x <= b`` in one HiGHS model: rows are only ever appended,
-    so every re-solve warm-starts from the previous basis."""
+    """The working-set LP ``max c @ x, A x <= b`` (x free) solved as its dual in one HiGHS model:
+    ``min b @ y, A^T y = c, y >= 0``, whose ``n`` rows (one per variable, ~25) are far fewer than the
+    working set's rows (hundreds), so each simplex step is cheap; ``x`` is the dual of the equality
+    rows. A working-set row is a column of the dual: columns are only ever appended (at ``y = 0``,
+    keeping the dual feasible), so every re-solve continues from the previous basis (primal simplex).
+    """
 
     def __init__(self, h, c: np.ndarray, sizes: list[int]) -> None:
         import highspy
@@ -182,9 +187,10 @@ class _HighsLP:
         self.hs = highspy
         self.h, self.n, self.inf = h, c.size, highspy.kHighsInf
         self.optimal = highspy.HighsModelStatus.kOptimal
-        h.addVars(self.n, np.full(self.n, -self.inf), np.full(self.n, self.inf))
-        h.changeColsCost(self.n, np.arange(self.n, dtype=np.int32), -np.asarray(c, dtype=float))
-        self.block = np.empty(0, dtype=np.intp)  # block of every model row, in model order
+        h.setOptionValue("simplex_strategy", 4)  # primal simplex: appended columns keep y feasible
+        c = np.asarray(c, dtype=float)
+        h.addRows(self.n, c, c, 0, np.zeros(self.n, dtype=np.int32), np.zeros(0, dtype=np.int32), np.zeros(0))
+        self.block = np.empty(0, dtype=np.intp)  # block of every working-set row (dual column), in order
         self.index = np.empty(0, dtype=np.intp)  # its index within the block
         self.offset = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)  # block j: rows offset[j]...
 
@@ -192,13 +198,12 @@ class _HighsLP:
         """Append rows ``idx[j]`` of every block ``rows[j]`` (remembering each row's block and index)."""
         self.block = np.concatenate([self.block, *(np.full(i.size, j) for j, i in enumerate(idx))])
         self.index = np.concatenate([self.index, *idx])
-        values, cols, lengths, b = [], [], [], []
+        values, entries, lengths, b = [], [], [], []
         for blk, i in zip(rows, idx, strict=True):
             if i.size:
-                A = blk.A[i]
                 span = np.arange(self.n)[blk.cols if blk.cols is not None else slice(None)]
-                values.append(A.ravel())
-                cols.append(np.tile(span.astype(np.int32), i.size))
+                values.append(blk.A[i].ravel())
+                entries.append(np.tile(span.astype(np.int32), i.size))
                 lengths.append(np.full(i.size, span.size))
                 b.append(blk.b[i])
         if b:
@@ -206,8 +211,15 @@ class _HighsLP:
             starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int32)
             b = np.concatenate(b)
             k, nnz = b.size, int(lengths.sum())
-            self.h.addRows(
-                k, np.full(k, -self.inf), b, nnz, starts, np.concatenate(cols), np.concatenate(values)
+            self.h.addCols(
+                k,
+                b,
+                np.zeros(k),
+                np.full(k, self.inf),
+                nnz,
+                starts,
+                np.concatenate(entries),
+                np.concatenate(values),
             )
 
     def solve(self, rounds: int) -> np.ndarray:
@@ -215,18 +227,23 @@ class _HighsLP:
         status = self.h.getModelStatus()
         if status != self.optimal:
             name = str(status).split(".")[-1]
-            name = _HIGHS_STATUS.get(name, name)
-            rows = self.h.getNumRow()
+            # the dual of an infeasible LP is unbounded (or infeasible), and vice versa
+            name = {
+                "kUnbounded": "PrimalInfeasible",
+                "kInfeasible": "PrimalInfeasible",
+                "kUnboundedOrInfeasible": "PrimalInfeasible",
+            }.get(name, name)
+            rows = self.h.getNumCol()
             raise SubproblemError(name, f"HiGHS: {name} on {rows} rows (working-set round {rounds})")
-        return np.asarray(self.h.getSolution().col_value)
+        return np.asarray(self.h.getSolution().row_dual)
 
     def basis(self) -> LPBasis:
-        """The current basis by row identity."""
+        """The current basis by row identity: the working-set rows whose dual columns are basic."""
         b = self.h.getBasis()
         basic = self.hs.HighsBasisStatus.kBasic
-        nonbasic = np.array([s != basic for s in b.row_status], dtype=bool)
-        at = tuple(self.index[nonbasic & (self.block == j)] for j in range(self.offset.size - 1))
-        return LPBasis(at, tuple(b.col_status))
+        active = np.array([s == basic for s in b.col_status], dtype=bool)
+        at = tuple(self.index[active & (self.block == j)] for j in range(self.offset.size - 1))
+        return LPBasis(at, tuple(s != basic for s in b.row_status))
 
     def set_basis(self, basis: LPBasis) -> bool:
         """Start from ``basis`` (an earlier model's, mapped onto these rows by identity); False (and a
@@ -239,14 +256,13 @@ class _HighsLP:
         at = np.zeros(int(self.offset[-1]), dtype=bool)  # every row of every block, by global id
         for j, idx in enumerate(basis.at_bound):
             at[self.offset[j] + idx] = True
-        nonbasic = at[self.offset[self.block] + self.index]
-        n_basic_cols = sum(s == self.hs.HighsBasisStatus.kBasic for s in basis.columns)
-        if len(basis.columns) != self.n or nonbasic.sum() != n_basic_cols:
+        active = at[self.offset[self.block] + self.index]
+        if len(basis.columns) != self.n or active.sum() != sum(basis.columns):
             return False
+        st = self.hs.HighsBasisStatus
         hb = self.hs.HighsBasis()
-        hb.col_status = list(basis.columns)
-        up, bs = self.hs.HighsBasisStatus.kUpper, self.hs.HighsBasisStatus.kBasic
-        hb.row_status = [up if v else bs for v in nonbasic.tolist()]
+        hb.col_status = [st.kBasic if v else st.kLower for v in active.tolist()]
+        hb.row_status = [st.kLower if v else st.kBasic for v in basis.columns]
         hb.valid = True
         return self.h.setBasis(hb) == self.hs.HighsStatus.kOk
 
