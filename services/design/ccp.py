@@ -152,7 +152,7 @@ class _LoopRows:
 
 @dataclass
 class DesignProblem:
-    """Precomputed data of the CCP; pure arrays, no solver state."""
+    """Precomputed data of the CCP: arrays, no solver state (plus caches of linearization rows)."""
 
     objective: str
     axes: tuple[DesignedAxis, ...]

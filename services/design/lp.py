@@ -62,11 +62,11 @@ class ConeBlock:
 @dataclass(frozen=True)
 class LPBasis:
     """An optimal simplex basis by row identity, to warm-start the next subproblem (same blocks,
-    nearby coefficients): per row block the indices of the rows at their bound, and the columns'
-    HiGHS statuses."""
+    nearby coefficients): per row block the indices of the rows at their bound (active), and per
+    variable whether it is basic."""
 
     at_bound: tuple[np.ndarray, ...]
-    columns: tuple
+    basic_vars: tuple[bool, ...]
 
 
 @dataclass(frozen=True)
@@ -141,7 +141,12 @@ def _add(mask: np.ndarray, idx: np.ndarray) -> int:
     return new
 
 
-_HIGHS_STATUS = {"kInfeasible": "PrimalInfeasible", "kUnbounded": "DualInfeasible"}
+# HiGHS statuses of the dual LP -> the primal's: the dual of an infeasible LP is unbounded or infeasible
+_HIGHS_STATUS = {
+    "kUnbounded": "PrimalInfeasible",
+    "kInfeasible": "PrimalInfeasible",
+    "kUnboundedOrInfeasible": "PrimalInfeasible",
+}
 _highs_started = False
 
 
@@ -227,18 +232,14 @@ class _HighsLP:
         status = self.h.getModelStatus()
         if status != self.optimal:
             name = str(status).split(".")[-1]
-            # the dual of an infeasible LP is unbounded (or infeasible), and vice versa
-            name = {
-                "kUnbounded": "PrimalInfeasible",
-                "kInfeasible": "PrimalInfeasible",
-                "kUnboundedOrInfeasible": "PrimalInfeasible",
-            }.get(name, name)
+            name = _HIGHS_STATUS.get(name, name)
             rows = self.h.getNumCol()
             raise SubproblemError(name, f"HiGHS: {name} on {rows} rows (working-set round {rounds})")
         return np.asarray(self.h.getSolution().row_dual)
 
     def basis(self) -> LPBasis:
-        """The current basis by row identity: the working-set rows whose dual columns are basic."""
+        """The current basis by row identity: the working-set rows whose dual columns are basic (the
+        active rows) and the variables whose dual rows are not."""
         b = self.h.getBasis()
         basic = self.hs.HighsBasisStatus.kBasic
         active = np.array([s == basic for s in b.col_status], dtype=bool)
@@ -257,12 +258,13 @@ class _HighsLP:
         for j, idx in enumerate(basis.at_bound):
             at[self.offset[j] + idx] = True
         active = at[self.offset[self.block] + self.index]
-        if len(basis.columns) != self.n or active.sum() != sum(basis.columns):
+        # a basis of the dual has n basic entries: the active rows' columns and the nonbasic variables' rows
+        if len(basis.basic_vars) != self.n or active.sum() != sum(basis.basic_vars):
             return False
         st = self.hs.HighsBasisStatus
         hb = self.hs.HighsBasis()
         hb.col_status = [st.kBasic if v else st.kLower for v in active.tolist()]
-        hb.row_status = [st.kLower if v else st.kBasic for v in basis.columns]
+        hb.row_status = [st.kLower if v else st.kBasic for v in basis.basic_vars]
         hb.valid = True
         return self.h.setBasis(hb) == self.hs.HighsStatus.kOk
 
