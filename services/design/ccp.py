@@ -435,7 +435,7 @@ class DesignProblem:
 def _neg_real_product(u: np.ndarray, d: np.ndarray) -> np.ndarray:
     """``-Re(u[:, None] * D)`` for complex ``u`` (m,) and ``D`` given as real/imaginary parts
     ``d`` (m, 2, k): (m, k)."""
-    return d[:, 1] * u.imag[:, None] - d[:, 0] * u.real[:, None]
+    return np.einsum("ik,ikj->ij", np.stack([-u.real, u.imag], axis=1), d)
 
 
 def _row_norms(A: np.ndarray) -> np.ndarray:
