@@ -14,7 +14,6 @@ import stat
 import zipfile
 from pathlib import Path
 
-import scipy.io
 from stagehil.datafile import DataError, suffix_of
 from stagehil.frd import FRD
 from stagehil.spectra import Spectra
@@ -32,6 +31,8 @@ def detect_kind(path: Path) -> str:
             with zipfile.ZipFile(path) as z:
                 names = [n.removesuffix(".npy") for n in z.namelist()]
         elif suffix == ".mat":
+            import scipy.io  # only for .mat uploads: it costs ~0.1 s of the service's start-up
+
             names = [entry[0] for entry in scipy.io.whosmat(path)]
         else:
             with open(path, newline="", encoding="utf-8-sig") as fh:
