@@ -3,10 +3,13 @@
 
 from __future__ import annotations
 
+import time
+
 from stagehil import bus
 from stagehil.stack.status import parse_token
 
 STAGE_TOKENS = "stagehil/stage/*"
+ALIVE_POLL_S = 0.2  # how often is_alive asks again while the token is missing
 MEASURE_TOKENS = "stagehil/measure/*"
 
 
@@ -24,8 +27,18 @@ def alive(session, pattern: str, timeout_s: float) -> list[str]:
 
 
 def is_alive(session, stage_id: str, timeout_s: float) -> bool:
-    replies = session.liveliness().get(bus.stage_key(stage_id), timeout=timeout_s)
-    return any(r.ok is not None for r in replies)
+    """Whether stage ``stage_id``'s liveliness token is seen within ``timeout_s`` (s). Asked again
+    every ``ALIVE_POLL_S`` while it is missing: a stage whose link was dropped (a lease missed on a
+    loaded machine) and that reconnects within the timeout counts as alive, not as gone."""
+    key = bus.stage_key(stage_id)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        remaining = max(deadline - time.monotonic(), ALIVE_POLL_S)
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=remaining)):
+            return True
+        if time.monotonic() + ALIVE_POLL_S >= deadline:
+            return False
+        time.sleep(ALIVE_POLL_S)
 
 
 def query_all(session, keys: list[str], payload: dict, timeout_s: float) -> list[dict | None]:
