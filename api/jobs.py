@@ -10,7 +10,9 @@ writing: the restarted server has failed the job with ``service restarted``).
 
 A measurement job drives one stage over the server's Zenoh session (``stagehil.measure``), one job
 at a time per stage, on a thread (it waits on the network), and puts the dataset and its sidecar
-into the catalog.
+into the catalog. Cancelling a running one (:meth:`MeasurementJobs.cancel`) cancels its experiment
+on the stage (``cmd/cancel``) and starts no other; a job whose experiment is cancelled on the stage,
+by anyone, ends ``cancelled`` with the stage's reason, and nothing of it is stored.
 """
 
 from __future__ import annotations
@@ -200,6 +202,7 @@ class MeasurementJobs:
         self.timeout_s = timeout_s
         self._lock = threading.Lock()
         self._threads: dict[str, ThreadPoolExecutor] = {}
+        self._clients: dict[str, object] = {}  # job id -> the StageClient of its campaign, while it runs
 
     def submit(self, job_id: str, stage: str, kind: str, design: dict | None) -> None:
         with self._lock:
@@ -208,43 +211,64 @@ class MeasurementJobs:
                 pool = self._threads[stage] = ThreadPoolExecutor(1, thread_name_prefix=f"measure-{stage}")
             pool.submit(self._run, job_id, stage, kind, design)
 
+    def cancel(self, job_id: str) -> list[str]:
+        """Cancel running job ``job_id`` on its stage (its store flag is set already): the experiment
+        its campaign waits for is cancelled (``cmd/cancel``) and it starts no other. Returns the
+        experiments the stage cancelled (none: between two experiments, or not running here)."""
+        with self._lock:
+            client = self._clients.get(job_id)
+        return [] if client is None else client.cancel_runs()
+
     def _run(self, job_id: str, stage: str, kind: str, design: dict | None) -> None:
         from stagehil.measure.campaign import measure_dataset
-        from stagehil.measure.client import StageClient
+        from stagehil.measure.client import ExperimentEndedError, RunsCancelledError, StageClient
 
-        if not self.store.start_job(job_id):
-            return
         client = StageClient(self.session, stage)
+        with self._lock:  # before it runs: a cancel request from now on reaches its client
+            self._clients[job_id] = client
+        paths: list[Path] = []
         try:
+            if not self.store.start_job(job_id):
+                return
             dataset_id = new_id("dataset")
             # the measurement job as the CLI and the measurement service run it (files named by the id)
             path, result = measure_dataset(
                 client, kind, self.store.datasets_dir, dataset_id, design, self.timeout_s
             )
-            sidecar = json.loads(path.with_suffix(".json").read_text())
-            self.store.add_dataset(
+            paths = [path, path.with_suffix(".json")]
+            stored = self.store.finish_measurement(
+                job_id,
                 dataset_id,
+                {"stage_s": result.stage_s, "wall_s": result.wall_s},
                 kind=kind,
                 file=path.name,
                 filename=f"{kind}-{job_id}.npz",
                 stage=stage,
                 origin={"measurement": job_id},
                 meta=metadata(read_dataset(path, kind)),
-                sidecar=sidecar,
+                sidecar=json.loads(paths[1].read_text()),
                 size=path.stat().st_size,
                 sha256=sha256_of(path),
             )
-            self.store.finish_job(
-                job_id,
-                "done",
-                dataset=dataset_id,
-                result={"stage_s": result.stage_s, "wall_s": result.wall_s},
-            )
+            if stored:
+                paths = []
+            else:  # cancelled after its last experiment (or failed by a shutdown): nothing is stored
+                self.store.finish_job(
+                    job_id, "cancelled", error="cancelled by request after its experiments ended; not stored"
+                )
+        except (ExperimentEndedError, RunsCancelledError) as exc:  # stopped, failed or cancelled on the stage
+            state = "cancelled" if exc.cancelled else "failed"
+            log.warning("measurement job %s %s: %s", job_id, state, exc)
+            self.store.finish_job(job_id, state, error=str(exc))
         except Exception as exc:  # a failed measurement fails its job, never the service
             log.warning("measurement job %s failed: %s", job_id, exc)
             self.store.finish_job(job_id, "failed", error=str(exc) or repr(exc))
         finally:
+            with self._lock:
+                self._clients.pop(job_id, None)
             client.close()
+            for p in paths:  # written, but not in the catalog
+                p.unlink(missing_ok=True)
 
     def shutdown(self) -> None:
         with self._lock:

@@ -241,6 +241,7 @@ class MeasurementJobOut(BaseModel):
     dataset: str | None = Field(description="the measured dataset (when done)")
     stage_s: float | None = Field(description="stage time spent, s")
     wall_s: float | None
+    cancel_requested: bool = Field(description="whether this service was asked to cancel it (DELETE)")
     created: float
     started: float | None
     finished: float | None

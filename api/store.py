@@ -106,6 +106,12 @@ CREATE INDEX IF NOT EXISTS datasets_kind ON datasets (kind, stage, created);
 """
 
 
+_INSERT_DATASET = (
+    "INSERT INTO datasets (id, kind, file, filename, stage, origin, meta, sidecar, size, sha256, created) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+)
+
+
 def new_id(kind: str) -> str:
     """A fresh opaque id of ``kind`` (dataset, design, measurement, deployment)."""
     return f"{_PREFIX[kind]}-{secrets.token_hex(8)}"
@@ -206,29 +212,55 @@ class Store:
         sha256: str,
     ) -> dict:
         """Insert a dataset whose file ``<data>/datasets/<file>`` is already complete."""
-        if not _FILE_NAME.match(file) or not file.startswith(dataset_id + "."):
-            raise ValueError(f"dataset file name {file!r} does not belong to {dataset_id}")
+        row = self._dataset_row(dataset_id, kind, file, filename, stage, origin, meta, sidecar, size, sha256)
         with self._tx() as conn:
-            conn.execute(
-                "INSERT INTO datasets (id, kind, file, filename, stage, origin, meta, sidecar, size, sha256, "
-                "created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    dataset_id,
-                    kind,
-                    file,
-                    filename,
-                    stage,
-                    _dumps(origin),
-                    _dumps(meta),
-                    _dumps(sidecar),
-                    size,
-                    sha256,
-                    time.time(),
-                ),
-            )
+            conn.execute(_INSERT_DATASET, row)
         dataset = self.get_dataset(dataset_id)
         assert dataset is not None
         return dataset
+
+    @staticmethod
+    def _dataset_row(
+        dataset_id: str, kind: str, file: str, filename: str, stage: str | None, origin: dict,
+        meta: dict, sidecar: dict | None, size: int, sha256: str,
+    ) -> tuple:  # fmt: skip
+        if not _FILE_NAME.match(file) or not file.startswith(dataset_id + "."):
+            raise ValueError(f"dataset file name {file!r} does not belong to {dataset_id}")
+        return (
+            *(dataset_id, kind, file, filename, stage, _dumps(origin), _dumps(meta), _dumps(sidecar)),
+            *(size, sha256, time.time()),
+        )
+
+    def finish_measurement(
+        self,
+        job_id: str,
+        dataset_id: str,
+        result: dict,
+        *,
+        kind: str,
+        file: str,
+        filename: str,
+        stage: str | None,
+        origin: dict,
+        meta: dict,
+        sidecar: dict | None,
+        size: int,
+        sha256: str,
+    ) -> bool:
+        """In one transaction: insert the measured dataset (its file complete) and finish measurement
+        job ``job_id`` ``done`` with it and ``result``, if the job is running and nobody asked to
+        cancel it; else write nothing and return False (the caller removes the file)."""
+        row = self._dataset_row(dataset_id, kind, file, filename, stage, origin, meta, sidecar, size, sha256)
+        with self._tx() as conn:
+            cur = conn.execute(
+                "UPDATE jobs SET state = 'done', result = ?, dataset = ?, finished = ? "
+                "WHERE id = ? AND state = 'running' AND cancel = 0",
+                (_dumps(result), dataset_id, time.time(), job_id),
+            )
+            if cur.rowcount != 1:
+                return False
+            conn.execute(_INSERT_DATASET, row)
+        return True
 
     @staticmethod
     def _dataset(row: sqlite3.Row) -> dict:
@@ -399,7 +431,8 @@ class Store:
 
     def request_cancel(self, job_id: str) -> str | None:
         """Cancel a job: a queued one at once, a running one at its next iterate (the worker sees
-        the flag). Returns the state after the request (None: no such job)."""
+        the flag; a measurement job is also told, ``MeasurementJobs.cancel``). Returns the state
+        after the request (None: no such job)."""
         with self._tx() as conn:
             row = conn.execute("SELECT state FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None:

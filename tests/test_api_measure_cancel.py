@@ -71,7 +71,7 @@ def rig(tmp_path_factory):
         procs.append(api)
         http = httpx.Client(base_url=f"http://127.0.0.1:{api_port}", timeout=60)
         deadline = time.monotonic() + 60
-        while not (_stage_status(http) or {}).get("state") == "idle":
+        while (_stage_status(http) or {}).get("state") != "idle":
             assert time.monotonic() < deadline, "the API does not see the stage idle"
             time.sleep(0.3)
         gate, session = Gate(port), client_session(port)
@@ -217,7 +217,8 @@ def test_an_ended_job_is_refused_with_its_state_and_unknown_ids_are_404(rig):
         gate.release()
     _assert_nothing_stored(http, data, kept, job)
     r = http.delete(f"{base}/mj-0123456789abcdef")
-    assert r.status_code == 404 and r.json()["detail"] == f"no measurement job mj-0123456789abcdef on stage {STAGE}"
+    assert r.status_code == 404
+    assert r.json()["detail"] == f"no measurement job mj-0123456789abcdef on stage {STAGE}"
     r = http.delete(f"/stages/elsewhere/measurements/{job['id']}")  # a job of another stage
     assert r.status_code == 404, r.text
     assert http.delete(f"{base}/dj-0123456789abcdef").status_code == 422  # not a measurement id

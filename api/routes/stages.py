@@ -23,7 +23,7 @@ from stagehil.api.schemas import (
     MeasurementJobPage,
     StageOut,
 )
-from stagehil.api.store import ID_PATTERNS, STAGE_ID_PATTERN, new_id
+from stagehil.api.store import FINAL, ID_PATTERNS, STAGE_ID_PATTERN, new_id
 
 router = APIRouter(
     prefix="/stages", tags=["stages"], dependencies=[Depends(require_token)], responses=AUTH_RESPONSES
@@ -67,6 +67,7 @@ def public_measurement(job: dict) -> MeasurementJobOut:
         dataset=job["dataset"],
         stage_s=result.get("stage_s"),
         wall_s=result.get("wall_s"),
+        cancel_requested=job["cancel"],
         created=job["created"],
         started=job["started"],
         finished=job["finished"],
@@ -136,10 +137,41 @@ def list_measurements(
     responses=error(404, "no such measurement job on this stage"),
 )
 def get_measurement(stage_id: StageIdPath, job_id: JobIdPath, svc: ServiceDep) -> MeasurementJobOut:
+    return public_measurement(_load_measurement(svc, stage_id, job_id))
+
+
+def _load_measurement(svc: Service, stage_id: str, job_id: str) -> dict:
     job = svc.store.get_job(job_id, "measurement")
     if job is None or job["stage"] != stage_id:
         raise HTTPException(404, f"no measurement job {job_id} on stage {stage_id}")
-    return public_measurement(job)
+    return job
+
+
+@router.delete(
+    "/{stage_id}/measurements/{job_id}",
+    response_model=MeasurementJobOut,
+    summary="Cancel a measurement job (a running one: its experiment on the stage, cmd/cancel)",
+    description=(
+        "A queued job is cancelled at once and never starts. For a running one the stage is sent "
+        "`cmd/cancel` for the experiment the job waits for, and the job starts no other; it ends "
+        "`cancelled` with the stage's reason in `error` once the stage has stopped the experiment "
+        "(the reply may still say `running`, with `cancel_requested`). Nothing of a cancelled job is "
+        "stored. A job that is cancelled already is returned as it is; one that is done or failed "
+        "is refused (409)."
+    ),
+    responses={
+        **error(404, "no such measurement job on this stage"),
+        **error(409, "the job is done or failed already (the message names its state)"),
+    },
+)
+def cancel_measurement(stage_id: StageIdPath, job_id: JobIdPath, svc: ServiceDep) -> MeasurementJobOut:
+    _load_measurement(svc, stage_id, job_id)
+    state = svc.store.request_cancel(job_id)
+    if state in FINAL and state != "cancelled":
+        raise HTTPException(409, f"measurement job {job_id} is {state} already; nothing to cancel")
+    if state == "running":
+        svc.measurements.cancel(job_id)
+    return public_measurement(_load_measurement(svc, stage_id, job_id))
 
 
 @router.post(

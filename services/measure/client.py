@@ -16,6 +16,9 @@ is refused with the number of lost batches/samples.
 
 Only experiments started by this client are collected (registered before the command is sent);
 their batches are released when :meth:`StageClient.run` returns or fails.
+:meth:`StageClient.cancel_runs` ends a campaign run by this client from another thread: the
+experiment it waits for is cancelled on the stage, and it starts no other
+(:class:`RunsCancelledError`).
 """
 
 from __future__ import annotations
@@ -51,6 +54,12 @@ class ExperimentEndedError(StageError):
         return self.record.get("state") == "stopped" and str(self.record.get("error") or "").startswith(
             "cancelled"
         )
+
+
+class RunsCancelledError(StageError):
+    """:meth:`StageClient.cancel_runs` was called before the experiment was started on the stage."""
+
+    cancelled = True  # as ExperimentEndedError.cancelled
 
 
 @dataclass(frozen=True)
@@ -145,6 +154,7 @@ class StageClient:
         self._cond = threading.Condition()
         self._token: bool | None = None  # the stage's liveliness token: seen, gone, unknown
         self._appearances = 0  # how often the token came back after it was gone (a new link)
+        self._runs_cancelled = False  # cancel_runs was called: run() starts nothing any more
         self._signals_key = bus.signals_key(stage_id)
         self._experiments_key = bus.experiments_key(stage_id)
         # one subscriber for both keys: one reader thread, so a record is handled after the
@@ -255,6 +265,25 @@ class StageClient:
         payload = {"all": True} if experiment is None else {"experiment": experiment}
         return list(self.command("cancel", payload)["cancelled"])
 
+    def cancel_runs(self) -> list[str]:
+        """Cancel what this client runs (from any thread): every experiment a :meth:`run` waits for
+        is cancelled on the stage (``cmd/cancel``; that run raises :class:`ExperimentEndedError`),
+        and every later :meth:`run` raises :class:`RunsCancelledError` without starting one. An
+        experiment the stage is being asked to start right now is cancelled as soon as it has
+        taken it. Returns the experiments the stage cancelled."""
+        with self._cond:
+            self._runs_cancelled = True
+            names = list(self._pending)
+        return [name for name in names if self._cancel_if_active(name)]
+
+    def _cancel_if_active(self, name: str) -> bool:
+        """``cancel(name)``; False if the stage refused (not known yet, or ended already) or is silent."""
+        try:
+            self.cancel(name)
+        except StageError:
+            return False
+        return True
+
     def run(self, command: str, payload: dict, timeout_s: float) -> ExperimentData:
         """Start an experiment (``scan`` or ``excite``) and return its complete data.
 
@@ -265,6 +294,10 @@ class StageClient:
         if not isinstance(name, str):
             raise StageError(f"experiment name must be a string, got {name!r}")
         with self._cond:
+            if self._runs_cancelled:
+                raise RunsCancelledError(
+                    f"experiment {name} was not started on stage {self.stage_id}: its campaign was cancelled"
+                )
             if name in self._pending:
                 raise StageError(f"experiment {name} is already being collected by this client")
             self._pending[name] = _Pending()
@@ -275,6 +308,10 @@ class StageClient:
                 raise StageError(
                     f"stage {self.stage_id} named the experiment {answer.get('experiment')!r}, not {name!r}"
                 )
+            with self._cond:
+                late = self._runs_cancelled
+            if late:  # cancel_runs came while the stage was taking it (its cancel may have been early)
+                self._cancel_if_active(name)
             expected = int(answer["samples"])
             rate_hz = float(self.command("status")["rate_hz"])
             pending = self._wait(name, expected, timeout_s, bad0)
