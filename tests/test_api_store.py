@@ -40,6 +40,31 @@ def test_cancel_a_queued_job_at_once_a_running_one_at_its_next_iterate(tmp_path)
     assert store.request_cancel("dj-nope") is None
 
 
+def test_a_measured_dataset_is_stored_with_its_done_job_unless_the_job_was_cancelled(tmp_path):
+    store = Store(tmp_path)
+    ids = {state: f"mj-000000000000000{i}" for i, state in enumerate(("running", "cancel", "failed"))}
+    for job_id in ids.values():
+        store.add_job(job_id, "measurement", {"kind": "frd"}, stage="s1")
+        assert store.start_job(job_id)
+    assert store.request_cancel(ids["cancel"]) == "running"
+    assert store.finish_job(ids["failed"], "failed", error="service stopped")
+    stored = {}
+    for i, (state, job_id) in enumerate(ids.items()):
+        ds = f"ds-00000000000000a{i}"
+        stored[state] = store.finish_measurement(
+            job_id, ds, {"stage_s": 8.0, "wall_s": 2.0}, kind="frd", file=f"{ds}.npz",
+            filename=f"frd-{job_id}.npz", stage="s1", origin={"measurement": job_id}, meta={"axes": []},
+            sidecar={"kind": "frd"}, size=1, sha256="0",
+        )  # fmt: skip
+    assert stored == {"running": True, "cancel": False, "failed": False}
+    assert [d["id"] for d in store.list_datasets()[0]] == ["ds-00000000000000a0"]
+    done = store.get_job(ids["running"])
+    assert (done["state"], done["dataset"], done["result"]) == ("done", "ds-00000000000000a0", {
+        "stage_s": 8.0, "wall_s": 2.0})  # fmt: skip
+    assert [store.get_job(ids[s])["state"] for s in ("cancel", "failed")] == ["running", "failed"]
+    assert store.get_job(ids["cancel"])["dataset"] is None
+
+
 def test_recover_fails_active_jobs_and_drops_unreferenced_files(tmp_path):
     store = Store(tmp_path)
     for i, state in enumerate(("queued", "running", "done")):

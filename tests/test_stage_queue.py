@@ -20,7 +20,7 @@ import zenoh
 from stagehil import bus
 from stagehil.axes import AXES
 from stagehil.filters import FilterBank, Resonance
-from stagehil.measure.client import ExperimentEndedError, StageClient, StageError
+from stagehil.measure.client import ExperimentEndedError, RunsCancelledError, StageClient, StageError
 from stagehil.stage.runner import MAX_RESONANCES_PER_AXIS, StageLoop
 from stagehil.stage.service import (
     CANCELLED_QUEUED,
@@ -286,6 +286,62 @@ def _bank(per_axis: dict[str, int]) -> FilterBank:
         return Resonance(f, 0.05, rho1=2 * 0.05 * 2 * math.pi * f * 0.1, rho2=0.0)
 
     return FilterBank({a: [peak(float(f)) for f in np.geomspace(2, 40, k)] for a, k in per_axis.items()})
+
+
+def test_cancel_runs_stops_the_awaited_experiment_and_starts_no_other(stage):
+    """``StageClient.cancel_runs`` from another thread (what cancelling a REST measurement job
+    does): the experiment its campaign waits for is cancelled on the stage, and the campaign's next
+    experiment is never sent."""
+    _, session, collector, _, gate = stage
+    mine = StageClient(session, STAGE, stall_s=5.0)
+    results: dict[str, object] = {}
+
+    def run() -> None:
+        try:
+            results["run"] = mine.run("excite", {"spec": _spec(60.0), "experiment": "cr-run"}, 120)
+        except StageError as exc:
+            results["run"] = exc
+
+    try:
+        gate.hold("cr-run")
+        thread = threading.Thread(target=run)
+        thread.start()
+        _wait_running(session, "cr-run")
+        assert mine.cancel_runs() == ["cr-run"]
+        gate.open()
+        thread.join(60)
+        stopped = results["run"]
+        assert isinstance(stopped, ExperimentEndedError) and stopped.cancelled, stopped
+        assert collector.wait_record("cr-run", 10)["error"] == CANCELLED_RUNNING
+        with pytest.raises(RunsCancelledError, match="cr-next was not started on stage q1: its campaign"):
+            mine.run("excite", {"spec": _spec(0.2), "experiment": "cr-next"}, 60)
+        assert "cr-next" not in [e["id"] for e in _cmd(session, "status", {})["history"]]
+    finally:
+        gate.open()
+        mine.close()
+
+
+class _CancelledWhileStarting(StageClient):
+    """A client whose ``cancel_runs`` comes while its excite command is on its way to the stage."""
+
+    early: list[str] | None = None
+
+    def command(self, name: str, payload: dict | None = None, timeout_s: float | None = None) -> dict:
+        if name == "excite":
+            self.early = self.cancel_runs()  # the stage does not know the experiment yet
+        return super().command(name, payload, timeout_s)
+
+
+def test_cancel_runs_while_the_stage_takes_the_experiment_cancels_it_once_taken(stage):
+    _, session, collector, _, _ = stage
+    mine = _CancelledWhileStarting(session, STAGE, stall_s=5.0)
+    try:
+        with pytest.raises(ExperimentEndedError) as ended:
+            mine.run("excite", {"spec": _spec(60.0), "experiment": "cr-late"}, 60)
+        assert ended.value.cancelled and mine.early == []
+        assert collector.wait_record("cr-late", 10)["error"] in (CANCELLED_RUNNING, CANCELLED_QUEUED)
+    finally:
+        mine.close()
 
 
 def test_filter_banks_beyond_the_loops_limits_are_refused(stage):
