@@ -116,6 +116,9 @@ def test_health_and_docs_are_open_every_other_route_needs_the_token(api):
     assert "swagger" in httpx.get(f"{base}/docs").text.lower()
     spec = httpx.get(f"{base}/openapi.json").json()
     assert {"/datasets", "/designs/{job_id}/filter", "/stages/{stage_id}/filter"} <= set(spec["paths"])
+    cancel = spec["paths"]["/stages/{stage_id}/measurements/{job_id}"]["delete"]  # as DELETE /designs/{id}
+    assert cancel["summary"].startswith("Cancel a measurement job")
+    assert {"404", "409"} <= set(cancel["responses"])
     missing = httpx.get(f"{base}/datasets")
     assert missing.status_code == 401 and missing.headers["www-authenticate"] == "Bearer"
     assert httpx.get(f"{base}/designs", headers={"Authorization": "Bearer nope"}).status_code == 403
