@@ -27,10 +27,14 @@ import traceback
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from stagehil.api.ingest import metadata, read_dataset
 from stagehil.api.store import Store, new_id
 from stagehil.safefile import sha256_of
+
+if TYPE_CHECKING:
+    from stagehil.measure.client import StageClient
 
 log = logging.getLogger(__name__)
 WORKER_NICENESS = 10
@@ -202,7 +206,7 @@ class MeasurementJobs:
         self.timeout_s = timeout_s
         self._lock = threading.Lock()
         self._threads: dict[str, ThreadPoolExecutor] = {}
-        self._clients: dict[str, object] = {}  # job id -> the StageClient of its campaign, while it runs
+        self._clients: dict[str, StageClient] = {}  # job id -> the StageClient of its campaign, while it runs
 
     def submit(self, job_id: str, stage: str, kind: str, design: dict | None) -> None:
         with self._lock:
