@@ -3,7 +3,8 @@
 At start-up the catalog is recovered (jobs a killed server left queued or running are failed with
 ``service restarted``), the design workers are started and one Zenoh session is opened
 (``settings.zenoh_mode``, its endpoints, multicast scouting off). At shutdown running jobs are failed with
-``service stopped`` (workers stop at their next iterate) and the session is closed. No CORS
+``service stopped`` (workers stop at their next iterate, measurements' experiments are cancelled
+on their stage) and the session is closed. No CORS
 headers are sent (cross-origin browser calls are refused by the browser).
 """
 

@@ -275,7 +275,19 @@ class MeasurementJobs:
                 p.unlink(missing_ok=True)
 
     def shutdown(self) -> None:
+        """Stop: queued jobs never start, and the experiments of running ones are cancelled on their
+        stage (``cmd/cancel``), so no stage runs on for a service that is gone (the caller has failed
+        the jobs in the store)."""
         with self._lock:
             pools = list(self._threads.values())
+            clients = list(self._clients.items())
         for pool in pools:
             pool.shutdown(wait=False, cancel_futures=True)
+        for job_id, client in clients:
+            if cancelled := client.cancel_runs():
+                log.info(
+                    "measurement job %s: cancelled %s on stage %s at shutdown",
+                    job_id,
+                    cancelled,
+                    client.stage_id,
+                )

@@ -223,3 +223,22 @@ def test_an_ended_job_is_refused_with_its_state_and_unknown_ids_are_404(rig):
     assert r.status_code == 404, r.text
     assert http.delete(f"{base}/dj-0123456789abcdef").status_code == 422  # not a measurement id
     _wait_idle(http)
+
+
+def test_stopping_the_api_cancels_the_experiment_of_its_running_job(rig, tmp_path):
+    http, gate, _, _, _ = rig
+    listen = _stage_status(http)["listen"]
+    other, port = start_api(tmp_path / "data", tmp_path / "api.log", args=["--connect", *listen[:1]])
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as mine:
+            while (_stage_status(mine) or {}).get("state") != "idle":
+                time.sleep(0.1)
+            gate.hold()
+            job = mine.post(f"/stages/{STAGE}/measurements", json={"kind": "spectra"}).json()
+            name = _running_experiment(mine, f"/stages/{STAGE}/measurements/{job['id']}")
+    finally:
+        stop_api(other)  # SIGTERM while the scan runs, held by the gate
+        gate.release()
+    _wait_idle(http)
+    ended = _history(http)[name]
+    assert ended["state"] == "stopped" and ended["record"]["error"] == CANCELLED_RUNNING, ended
