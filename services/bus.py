@@ -36,7 +36,9 @@ experiment stopped or failed. A client waits for this record, not for the batch 
 (which a stopped or failed experiment never sends, and a slow network may drop).
 
 Commands take and return UTF-8 JSON: the reply is ``{"ok": true, ...}`` or ``{"ok": false,
-"error": "..."}`` (:func:`answer_query` answers every queryable of the product).
+"error": "..."}`` (:func:`answer_query` answers every queryable of the product). A command payload
+is at most ``MAX_COMMAND_BYTES`` (8 MiB; a design result with its iteration log is ~100 kB) and
+nested at most ``stagehil.safefile.MAX_DEPTH`` levels; NaN and Infinity are not JSON and refused.
 
 Sessions (:func:`zenoh_config`): multicast scouting off, explicit endpoints, Zenoh's shared-memory
 transport off (with it, a slow subscriber in another process on the same host lost batches
@@ -63,6 +65,7 @@ from stagehil.datafile import json_safe
 LEASE_MS = 2000  # a peer silent for this long is dead: its links and liveliness tokens are dropped
 KEEP_ALIVES = 4  # keep-alive messages per lease
 TX_QUEUE_BATCHES = 16  # Zenoh batches (<= 64 KB each) queued per link for data-priority messages
+MAX_COMMAND_BYTES = 8 << 20  # largest JSON payload decoded (commands, replies, records)
 SIGNALS_FORMAT = formats.SIGNALS
 EXPERIMENT_FORMAT = formats.EXPERIMENT
 EXPERIMENT_STATES = ("done", "stopped", "failed")
@@ -313,9 +316,15 @@ def encode_json(obj: object) -> bytes:
 
 
 def decode_json(payload: bytes | None, what: str = "payload") -> dict:
-    """Parse a JSON object payload (empty -> ``{}``); raises ValueError naming ``what``."""
+    """Parse a JSON object payload (empty -> ``{}``) of at most ``MAX_COMMAND_BYTES``; raises
+    ValueError naming ``what``."""
     if not payload:
         return {}
+    if len(payload) > MAX_COMMAND_BYTES:
+        raise ValueError(
+            f"{what} is {len(payload)} bytes, more than the bus's limit of {MAX_COMMAND_BYTES} bytes "
+            "(MAX_COMMAND_BYTES); refused unread"
+        )
     from stagehil.safefile import MAX_DEPTH, InputLimitError, loads_json_bounded
 
     try:
