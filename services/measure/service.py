@@ -5,16 +5,17 @@ Queryables ``stagehil/measure/<stage>/cmd/<name>`` (JSON in, JSON out):
 - ``frd``     ``{"name"?: str}``: measure the FRD with the default orthogonal multisines;
 - ``spectra`` ``{"name"?: str, "design"?: <stagehil.design/1>}``: scan (with the design's filters
   installed, or none) and compute the error spectra;
-- ``status``  the jobs and their results.
+- ``status``  ``{}``: the jobs and their results.
 
 ``frd``/``spectra`` reply at once with a job id; the job runs on a worker thread, one at a time.
 Each dataset is written to ``<data_dir>/<name>.npz`` + ``.json`` sidecar and announced on
 ``stagehil/measure/<stage>/datasets`` as ``{"job", "kind", "name", "path"}``. A failed job (lost
 batches, a refused command) is reported in ``status`` with its reason; nothing partial is written.
 
-A request is refused at once (``{"ok": false, "error": ...}``) for a ``name`` that is not a plain
-file name (a non-empty string without ``/``, ``\\`` or control characters, not starting with ``.``,
-at most 250 bytes), a name already taken (``<name>.npz`` or ``<name>.json`` exists, or a queued or
+A request is refused at once (``{"ok": false, "error": ...}``) for a key it does not take (``KEYS``;
+``frd`` takes ``design`` only as null), a ``name`` that is not a plain file name (a non-empty
+string without ``/``, ``\\``, control characters or lone surrogates, not starting with ``.``, at
+most 250 bytes), a name already taken (``<name>.npz`` or ``<name>.json`` exists, or a queued or
 running job has it: nothing is overwritten), or a ``design`` that is not a JSON object of format
 ``stagehil.design/1``. Every request gets a reply, also when the service fails unexpectedly (the
 traceback goes to its log). Non-finite numbers are sent and written as JSON ``null``.
@@ -46,6 +47,7 @@ from stagehil.safefile import MAX_DEPTH, nesting_depth
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
+KEYS = {"frd": ("name", "design"), "spectra": ("name", "design"), "status": ()}  # frd: design null
 ACTIVE = ("queued", "running")
 
 
@@ -161,6 +163,9 @@ class MeasureService:
 
     def _handler(self, command: str):
         def answer(request: dict) -> dict:
+            unknown = sorted(set(request) - set(KEYS[command]))
+            if unknown:
+                raise ValueError(f"unknown key(s) {unknown}; expected {list(KEYS[command])}")
             return self._status() if command == "status" else self._submit(command, request)
 
         def handle(query) -> None:
