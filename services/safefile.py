@@ -129,14 +129,33 @@ def _path_max(directory: Path) -> int:
         return 4096
 
 
+_CONTROL_CATEGORIES = ("Cc", "Zl", "Zp")  # C0, DEL, C1; line separator; paragraph separator
+
+
+def control_character(text: str) -> str | None:
+    """What makes ``text`` unfit for a name or a log line, or None: the first control character
+    (C0, DEL, C1: newlines, NUL, NEL), Unicode line/paragraph separator (U+2028, U+2029) or lone
+    surrogate (not UTF-8: ``"\ud800"``, or a byte smuggled in as ``"\udc80"``), with its index."""
+    import unicodedata
+
+    for i, c in enumerate(text):
+        category = unicodedata.category(c)
+        if category in _CONTROL_CATEGORIES:
+            return f"a control character ({c!r} at index {i})"
+        if category == "Cs":
+            return f"a lone surrogate, not UTF-8 ({c!r} at index {i})"
+    return None
+
+
 def bad_name_reason(name: str) -> str | None:
     """Why ``name`` (one path component) is not a usable file name, or None: empty, ``.``/``..``,
-    control characters (newlines, NUL, ...) or a path separator."""
+    control characters (newlines, NUL, U+2028, ...: :func:`control_character`), lone surrogates or a
+    path separator."""
     if not name or name in (".", ".."):
         return f"{name!r} is not a file name"
-    bad = [c for c in name if ord(c) < 0x20 or ord(c) == 0x7F]
+    bad = control_character(name)
     if bad:
-        return f"the name {name!r} contains a control character ({bad[0]!r} at index {name.index(bad[0])})"
+        return f"the name {name!r} contains {bad}"
     if "/" in name or "\0" in name:
         return f"the name {name!r} contains '/'"
     return None

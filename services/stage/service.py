@@ -44,6 +44,7 @@ from stagehil.axes import AXES
 from stagehil.discrete import discretize
 from stagehil.filters import FilterBank
 from stagehil.multisine import MultisineSpec
+from stagehil.safefile import control_character
 from stagehil.stage.model import closed_loop_matrix
 from stagehil.stage.publisher import SignalPublisher
 from stagehil.stage.runner import (
@@ -150,10 +151,12 @@ def _experiment_name(request: dict) -> str | None:
         return None
     if not isinstance(name, str):
         raise ValueError(f"'experiment' must be a string, got {type(name).__name__} {name!r}")
-    if not name.strip() or len(name) > MAX_NAME_LENGTH or any(ord(c) < 32 for c in name):
+    bad = control_character(name)
+    if not name.strip() or len(name) > MAX_NAME_LENGTH or bad:
+        shown = repr(name) if len(name) <= MAX_NAME_LENGTH else f"{name[:40]!r}... ({len(name)} characters)"
         raise ValueError(
             f"'experiment' must be a non-empty printable string of at most {MAX_NAME_LENGTH} "
-            f"characters, got {name!r}"
+            f"characters, got {shown}" + (f": it contains {bad}" if bad else "")
         )
     return name
 
@@ -455,7 +458,8 @@ class StageService:
         return None
 
     def cmd_status(self, request: dict) -> dict:
-        del request
+        """The stage's state, limits, filter and history; the request takes no keys."""
+        _check_keys(request, ())
         with self._lock:
             current = self._current.summary() if self._current else None
             failure = self.failure()
