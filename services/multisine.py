@@ -37,11 +37,17 @@ _JSON_KEYS = (
 )
 
 
+MAX_INT = 2**63 - 1  # integers of a spec (counts, bins) fit int64
+
+
 def _int(v: Any, name: str, minimum: int) -> int:
     if isinstance(v, bool) or not isinstance(v, int | np.integer):
         raise ValueError(f"multisine spec: {name!r} must be an integer, got {v!r}")
     if int(v) < minimum:
         raise ValueError(f"multisine spec: {name!r} must be >= {minimum}, got {int(v)}")
+    if int(v) > MAX_INT:
+        bits = int(v).bit_length()
+        raise ValueError(f"multisine spec: {name!r} must be at most 2**63 - 1, got a {bits}-bit integer")
     return int(v)
 
 
@@ -294,6 +300,12 @@ class MultisineSpec:
         lines = d["lines"]
         if not isinstance(lines, list) or not all(type(k) is int for k in lines):
             raise ValueError("multisine spec: 'lines' must be a list of integers (DFT bins)")
+        big = next((i for i, k in enumerate(lines) if abs(k) > MAX_INT), None)
+        if big is not None:
+            raise ValueError(
+                f"multisine spec: 'lines' index {big} is a {lines[big].bit_length()}-bit integer; bins must "
+                "satisfy 0 < k < period_samples / 2"
+            )
         arrays = {}
         for key in ("amplitudes", "phases"):
             v = d[key]
