@@ -9,8 +9,8 @@ after an optional setup (a running experiment, a full queue, a planted file), an
 
 - a reply arrives within ``REPLY_S`` (no hang), and it is a JSON object with a boolean ``ok``;
 - the case's expectation holds: a refusal ``{"ok": false, "error": ...}`` whose error contains the
-  case's fragment (the offending key, value or limit) and no traceback text, no ``internal error``
-  and no bare exception class name; or an accepted reply;
+  case's fragment (the offending key, value or limit), no traceback text, no ``internal error``,
+  no bare exception class name and at most ``MAX_ERROR_CHARS`` characters; or an accepted reply;
 - afterwards both services answer ``cmd/status`` and settle (what the case queued is cancelled
   with ``cmd/cancel`` ``{"all": true}``, a measurement job it started ends), within ``SETTLE_S``;
 - nothing was written outside the measurement service's data directory, and in it only datasets
@@ -38,10 +38,12 @@ ACCEPTED = "accepted"
 REPLY_S = 15.0  # a reply later than this is a hang (a loaded 2-core machine: generous)
 SETTLE_S = 60.0  # what a case queued is cancelled and gone within this
 MEMORY_STEP_MB = 300.0  # peak RSS growth allowed during one case
+MAX_ERROR_CHARS = 2000  # a longer error echoes what it was sent
 STAGE = "hb1"
 RATE = 5000.0
 MAX_QUEUED = 4  # the rig's stage limits (small, so that floods are cheap)
 MAX_QUEUED_S = 900.0
+MEASURE_MAX_QUEUED = 4  # the rig's measurement service: jobs waiting behind the running one
 STAGE_COMMANDS = ("scan", "excite", "filter", "cancel", "status")
 MEASURE_COMMANDS = ("frd", "spectra", "status")
 _EXCEPTION_NAMES = re.compile(
@@ -62,6 +64,7 @@ class Case:
     expect: str = REFUSED
     fragment: str | None = None  # must appear in a refusal's error
     setup: Callable[[Rig], None] | None = None
+    key: str | None = None  # the key expression queried, if not the target's own (a wildcard)
 
 
 @dataclass
@@ -208,6 +211,25 @@ def measure_job(name: str) -> Callable[[Rig], None]:
     return setup
 
 
+def measure_flood(queued: int) -> Callable[[Rig], None]:
+    """Setup: a measurement job running (its experiment behind a long one on the stage) and
+    ``queued`` more waiting behind it."""
+
+    def setup(rig: Rig) -> None:
+        busy(500.0)(rig)
+        first = rig.must("measure/frd", {})["job"]
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            jobs = {j["job"]: j["state"] for j in rig.ask("measure/status")["jobs"]}
+            if jobs[first] == "running":
+                break
+            time.sleep(0.02)
+        for _ in range(queued):
+            rig.must("measure/frd", {})
+
+    return setup
+
+
 def planted(name: str, symlink_to: str | None = None) -> Callable[[Rig], None]:
     """Setup: a file (or a dangling symlink) ``name`` in the data directory."""
 
@@ -227,8 +249,8 @@ def planted(name: str, symlink_to: str | None = None) -> Callable[[Rig], None]:
 def build_cases() -> list[Case]:
     c: list[Case] = []
 
-    def add(name, category, target, payload, expect=REFUSED, fragment=None, setup=None):
-        c.append(Case(name, category, target, payload, expect, fragment, setup))
+    def add(name, category, target, payload, expect=REFUSED, fragment=None, setup=None, key=None):
+        c.append(Case(name, category, target, payload, expect, fragment, setup, key))
 
     targets = [f"stage/{k}" for k in STAGE_COMMANDS] + [f"measure/{k}" for k in MEASURE_COMMANDS]
 
@@ -841,6 +863,150 @@ def build_cases() -> list[Case]:
         lazy(lambda: {"design": genuine_design(), "name": "with-design"}),
         ACCEPTED,
     )
+    # wildcards: a command that changes state is answered only when addressed to its own key
+    for target, wildcard, body in (
+        ("stage/scan", "stagehil/stage/*/cmd/scan", {}),
+        ("stage/excite", "stagehil/stage/**/cmd/excite", {"spec": spec()}),
+        ("stage/cancel", "stagehil/stage/*/cmd/cancel", {"all": True}),
+        ("stage/filter", "stagehil/stage/*/cmd/filter", {"clear": True}),
+        ("measure/frd", "stagehil/measure/*/cmd/frd", {}),
+        ("measure/spectra", "stagehil/*/hb1/cmd/spectra", {}),
+    ):
+        add(
+            f"{wildcard}: a wildcard command",
+            "wildcard",
+            target,
+            obj(body),
+            fragment="wildcard",
+            key=wildcard,
+        )
+    for target, wildcard in (
+        ("stage/status", "stagehil/stage/*/cmd/status"),
+        ("measure/status", "stagehil/measure/*/cmd/status"),
+    ):
+        add(f"{wildcard}: a wildcard status", "wildcard", target, obj({}), ACCEPTED, key=wildcard)
+
+    # errors that would echo what they were sent
+    long = "x" * 100_000
+    add(
+        "stage/cancel: a 100000-character name",
+        "echo",
+        "stage/cancel",
+        obj({"experiment": long}),
+        fragment="no experiment",
+    )
+    add(
+        "stage/filter: clear = 100000 characters",
+        "echo",
+        "stage/filter",
+        obj({"clear": long}),
+        fragment="'clear'",
+    )
+    add(
+        "stage/excite: 20000 duplicated inputs",
+        "echo",
+        "stage/excite",
+        obj({"spec": spec(override={"inputs": ["w"] * 20_000})}),
+        fragment="duplicate input 'w'",
+    )
+    add(
+        "stage/excite: 20000 integer inputs",
+        "echo",
+        "stage/excite",
+        obj({"spec": spec(override={"inputs": list(range(20_000))})}),
+        fragment="'inputs' must be a list of strings",
+    )
+    add(
+        "measure/frd: a newline in 100000 characters",
+        "echo",
+        "measure/frd",
+        obj({"name": "a\n" + long}),
+        fragment="control character",
+    )
+    add(
+        "stage/scan: 100000 unknown keys",
+        "echo",
+        "stage/scan",
+        obj({f"k{i}": 1 for i in range(100_000)}),
+        fragment="unknown key(s)",
+    )
+
+    # numbers
+    add(
+        "stage/excite: rate_hz 1e400 (inf)",
+        "spec",
+        "stage/excite",
+        lambda rig: json.dumps({"spec": spec()}).replace("5000.0", "1e400", 1).encode(),
+        fragment="'rate_hz' must be a positive finite number",
+    )
+    add(
+        "stage/filter: rho1 1e400 (inf)",
+        "forged",
+        "stage/filter",
+        lambda rig: (
+            json.dumps(
+                edited_design(lambda d: d["filters"]["optimized"]["axes"]["z"][0].update(rho1=12345.678))()
+            )
+            .replace("12345.678", "1e400")
+            .encode()
+        ),
+        fragment="'rho1' must be finite",
+    )
+    add(
+        "stage/excite: exactly max_experiment_s",
+        "spec",
+        "stage/excite",
+        lambda rig: json.dumps(
+            {"spec": spec(override={"periods": 3000}), "experiment": rig.unique("longest")}
+        ).encode(),
+        ACCEPTED,
+    )
+    add(
+        "stage/excite: spec format 5",
+        "types",
+        "stage/excite",
+        obj({"spec": spec(override={"format": 5})}),
+        fragment="'format'",
+    )
+    add(
+        "stage/excite: spec phases 'x'",
+        "types",
+        "stage/excite",
+        obj({"spec": spec(override={"phases": "x"})}),
+        fragment="'phases'",
+    )
+    add(
+        "stage/excite: spec amplitudes 3-D",
+        "types",
+        "stage/excite",
+        obj({"spec": spec(override={"amplitudes": [[[1e-7]] * 5]})}),
+        fragment="'amplitudes'",
+    )
+    add(
+        "stage/filter: 33 resonances on z",
+        "filter",
+        "stage/filter",
+        lazy(edited_design(oversized_bank(33))),
+        fragment="33 resonances",
+    )
+
+    # the measurement service's queue
+    add(
+        "measure/frd: one more than its max_queued",
+        "flood",
+        "measure/frd",
+        obj({}),
+        fragment=f"max_queued = {MEASURE_MAX_QUEUED}",
+        setup=measure_flood(MEASURE_MAX_QUEUED),
+    )
+    add(
+        "measure/spectra: a design, one more than max_queued",
+        "flood",
+        "measure/spectra",
+        lazy(lambda: {"design": genuine_design()}),
+        fragment="max_queued",
+        setup=measure_flood(MEASURE_MAX_QUEUED),
+    )
     return c
 
 
@@ -920,12 +1086,14 @@ class Rig:
             return bus.stage_cmd_key(STAGE, command)
         return bus.measure_key(STAGE, f"cmd/{command}")
 
-    def send(self, target: str, payload: bytes | None, timeout: float = REPLY_S) -> tuple[object, float]:
-        """Send one raw payload; ``(decoded reply or None, seconds)``. A reply that is not JSON is
-        returned as its text."""
+    def send(
+        self, target: str, payload: bytes | None, timeout: float = REPLY_S, key: str | None = None
+    ) -> tuple[object, float]:
+        """Send one raw payload to ``target`` (or to the key expression ``key``); ``(decoded reply
+        or None, seconds)``. A reply that is not JSON is returned as its text."""
         t0 = time.perf_counter()
         kwargs = {} if payload is None else {"payload": payload}
-        replies = list(self.session.get(self.key(target), timeout=timeout, **kwargs))
+        replies = list(self.session.get(key or self.key(target), timeout=timeout, **kwargs))
         seconds = time.perf_counter() - t0
         for r in replies:
             if r.ok is not None:
@@ -1001,7 +1169,7 @@ def run_case(case: Case, rig: Rig) -> Outcome:
     before = rig.files()
     payload = case.payload(rig)
     peak0 = _peak_mb()
-    reply, seconds = rig.send(case.target, payload)
+    reply, seconds = rig.send(case.target, payload, key=case.key)
     del payload
     outcome = Outcome(case, reply if isinstance(reply, dict) else None, seconds)
     problem = _judge_reply(case, reply, seconds)
@@ -1034,6 +1202,8 @@ def _judge_reply(case: Case, reply: object, seconds: float) -> str | None:
         return f"an internal error: {error[:300]}"
     if _EXCEPTION_NAMES.search(error):
         return f"an exception class name in the error: {error[:300]}"
+    if len(error) > MAX_ERROR_CHARS:
+        return f"an error of {len(error)} characters (> {MAX_ERROR_CHARS}): it echoes the input"
     if case.fragment and case.fragment not in error:
         return f"the error lacks {case.fragment!r}: {error[:300]}"
     return None
