@@ -39,6 +39,8 @@ Commands take and return UTF-8 JSON: the reply is ``{"ok": true, ...}`` or ``{"o
 "error": "..."}`` (:func:`answer_query` answers every queryable of the product). A command payload
 is at most ``MAX_COMMAND_BYTES`` (8 MiB; a design result with its iteration log is ~100 kB) and
 nested at most ``stagehil.safefile.MAX_DEPTH`` levels; NaN and Infinity are not JSON and refused.
+A command that changes state (all but ``status``) is answered only when queried by its own key, not
+by a wildcard; a refusal's error is at most ``MAX_ERROR_CHARS`` characters.
 
 Sessions (:func:`zenoh_config`): multicast scouting off, explicit endpoints, Zenoh's shared-memory
 transport off (with it, a slow subscriber in another process on the same host lost batches
@@ -66,6 +68,7 @@ LEASE_MS = 2000  # a peer silent for this long is dead: its links and liveliness
 KEEP_ALIVES = 4  # keep-alive messages per lease
 TX_QUEUE_BATCHES = 16  # Zenoh batches (<= 64 KB each) queued per link for data-priority messages
 MAX_COMMAND_BYTES = 8 << 20  # largest JSON payload decoded (commands, replies, records)
+MAX_ERROR_CHARS = 1000  # a refusal's error is clipped to this (head and tail kept)
 SIGNALS_FORMAT = formats.SIGNALS
 EXPERIMENT_FORMAT = formats.EXPERIMENT
 EXPERIMENT_STATES = ("done", "stopped", "failed")
@@ -338,22 +341,46 @@ def decode_json(payload: bytes | None, what: str = "payload") -> dict:
     return obj
 
 
-def answer_query(query, command: str, handle: Callable[[dict], dict], logger: logging.Logger) -> None:
+def clip_error(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """``text`` if at most ``limit`` characters, else its head and tail around a note of how much
+    was left out (an error must not echo megabytes of what it was sent)."""
+    if len(text) <= limit:
+        return text
+    head, tail = (limit * 2) // 3, limit // 4
+    return f"{text[:head]} ...[{len(text) - head - tail} characters omitted]... {text[-tail:]}"
+
+
+def answer_query(
+    query,
+    command: str,
+    handle: Callable[[dict], dict],
+    logger: logging.Logger,
+    exact_key: str | None = None,
+) -> None:
     """Answer one query of a queryable with a JSON reply, whatever happens.
 
     ``handle(request) -> reply``: the request is the query's JSON object payload (empty -> ``{}``).
     A ValueError (or KeyError) from decoding or from ``handle`` is a refusal ``{"ok": false,
-    "error": "<command>: ..."}``; any other exception, or a reply that cannot be encoded, is an
-    ``internal error`` reply and its traceback goes to ``logger``. The query is ended at once
-    (even if replying fails because the querier went away)."""
+    "error": "<command>: ..."}`` (clipped to ``MAX_ERROR_CHARS``); any other exception, or a reply
+    that cannot be encoded, is an ``internal error`` reply and its traceback goes to ``logger``.
+    With ``exact_key`` (commands that change state) a query whose key expression is not exactly
+    ``exact_key`` (a wildcard such as ``stagehil/stage/*/cmd/scan``, which would reach every stage)
+    is refused unread. The query is ended at once (even if replying fails because the querier
+    went away)."""
     try:
+        asked = str(query.key_expr)
+        if exact_key is not None and asked != exact_key:
+            raise ValueError(
+                f"refused: the wildcard {asked} reaches every service it matches; send a command "
+                f"that changes state to {exact_key} itself"
+            )
         payload = query.payload.to_bytes() if query.payload is not None else None
         request = decode_json(payload, f"{command} request")
         reply = handle(request)
     except ValueError as exc:
-        reply = {"ok": False, "error": f"{command}: {exc}"}
+        reply = {"ok": False, "error": clip_error(f"{command}: {exc}")}
     except KeyError as exc:
-        reply = {"ok": False, "error": f"{command}: missing key {exc}"}
+        reply = {"ok": False, "error": clip_error(f"{command}: missing key {exc}")}
     except RecursionError:
         reply = {"ok": False, "error": f"{command}: the request is nested too deeply to parse"}
     except Exception as exc:  # every query gets an answer: the caller must not wait in vain

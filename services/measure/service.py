@@ -168,8 +168,10 @@ class MeasureService:
                 raise ValueError(f"unknown key(s) {unknown}; expected {list(KEYS[command])}")
             return self._status() if command == "status" else self._submit(command, request)
 
+        exact = None if command == "status" else bus.measure_key(self.stage_id, f"cmd/{command}")
+
         def handle(query) -> None:
-            bus.answer_query(query, command, answer, log)
+            bus.answer_query(query, command, answer, log, exact)
 
         return handle
 

@@ -241,9 +241,10 @@ class StageService:
 
     def _handler(self, command: str):
         method = getattr(self, f"cmd_{command}")
+        exact = None if command == "status" else bus.stage_cmd_key(self.stage_id, command)
 
         def handle(query) -> None:
-            bus.answer_query(query, command, method, log)
+            bus.answer_query(query, command, method, log, exact)
 
         return handle
 
