@@ -1059,7 +1059,9 @@ class Rig:
         self._measure_session = zenoh.open(
             bus.zenoh_config("peer", listen=[f"tcp/127.0.0.1:{p_measure}"], connect=[endpoint])
         )
-        self.measure = MeasureService(self._measure_session, STAGE, self.data_dir, timeout_s=60.0)
+        self.measure = MeasureService(
+            self._measure_session, STAGE, self.data_dir, timeout_s=60.0, max_queued=MEASURE_MAX_QUEUED
+        )
         self.session = client_session(p_stage, p_measure)
         wait_alive(self.session, bus.stage_key(STAGE))
         wait_alive(self.session, bus.measure_key(STAGE))

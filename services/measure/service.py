@@ -7,7 +7,9 @@ Queryables ``stagehil/measure/<stage>/cmd/<name>`` (JSON in, JSON out):
   installed, or none) and compute the error spectra;
 - ``status``  ``{}``: the jobs and their results.
 
-``frd``/``spectra`` reply at once with a job id; the job runs on a worker thread, one at a time.
+``frd``/``spectra`` reply at once with a job id; the job runs on a worker thread, one at a time;
+at most ``max_queued`` (default ``MAX_QUEUED``) jobs wait behind the running one (a job holds its
+request, a design up to ``bus.MAX_COMMAND_BYTES``), more are refused naming the limit.
 Each dataset is written to ``<data_dir>/<name>.npz`` + ``.json`` sidecar and announced on
 ``stagehil/measure/<stage>/datasets`` as ``{"job", "kind", "name", "path"}``. A failed job (lost
 batches, a refused command) is reported in ``status`` with its reason; nothing partial is written.
@@ -49,6 +51,7 @@ log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
 KEYS = {"frd": ("name", "design"), "spectra": ("name", "design"), "status": ()}  # frd: design null
 ACTIVE = ("queued", "running")
+MAX_QUEUED = 16  # default cap of the jobs waiting behind the running one
 
 
 def check_name(name: object) -> str:
@@ -117,7 +120,11 @@ class MeasureService:
         data_dir: Path,
         timeout_s: float = 900.0,
         listen: tuple[str, ...] = (),
+        max_queued: int = MAX_QUEUED,
     ) -> None:
+        if isinstance(max_queued, bool) or not isinstance(max_queued, int) or max_queued < 1:
+            raise ValueError(f"max_queued must be an integer >= 1, got {max_queued!r}")
+        self.max_queued = max_queued
         self.listen = tuple(listen)
         self.session, self.stage_id, self.data_dir, self.timeout_s = (
             session,
@@ -181,13 +188,16 @@ class MeasureService:
         if kind == "frd" and request.get("design") is not None:
             raise ValueError("the FRD is measured without filters (G excludes F): no design")
         design = check_design(request.get("design"))
-        n = self._journal.new_number()
         name = request.get("name")
+        if name is not None:
+            check_name(name)
+        with self._lock:  # refused before a job number is reserved (and the journal written)
+            self._check_admission()
+        n = self._journal.new_number()
         name = check_name(name if name is not None else f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
         job = Job(f"{kind}-{n}", kind, name, design=design)
         with self._lock:
-            if self._stopping:
-                raise ValueError("the measurement service is stopping")
+            self._check_admission()
             taken = [j.id for j in self._all.values() if j.name == name and j.state in ACTIVE]
             if taken:
                 raise ValueError(
@@ -201,6 +211,18 @@ class MeasureService:
             self._persist(job)
             self._jobs.put(job)
             return {"ok": True, **job.to_dict()}
+
+    def _check_admission(self) -> None:
+        """ValueError if no job is taken now: the service is stopping, or ``max_queued`` jobs wait
+        (call locked)."""
+        if self._stopping:
+            raise ValueError("the measurement service is stopping")
+        queued = sum(j.state == "queued" for j in self._all.values())
+        if queued >= self.max_queued:
+            raise ValueError(
+                f"refused: {queued} jobs are queued already, this service's limit (max_queued = "
+                f"{self.max_queued}); wait for them to run"
+            )
 
     def _status(self) -> dict:
         with self._lock:
