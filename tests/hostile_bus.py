@@ -287,7 +287,7 @@ def build_cases() -> list[Case]:
             "payload",
             t,
             raw(b'{"x": 1' + b"0" * 5000 + b"}"),
-            fragment="digits",
+            fragment="an integer of more than 4300 digits",
         )
 
     # empty payloads: a default request where the command has one
