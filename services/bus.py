@@ -55,6 +55,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -336,6 +337,11 @@ def decode_json(payload: bytes | None, what: str = "payload") -> dict:
         raise ValueError(f"{what} is not valid JSON: {exc}") from None
     except InputLimitError as exc:
         raise ValueError(str(exc)) from None
+    except ValueError as exc:  # json turns integer literals into int: Python's digit limit
+        if "integer string conversion" not in str(exc):
+            raise
+        limit = sys.get_int_max_str_digits()
+        raise ValueError(f"{what} is not valid JSON here: an integer of more than {limit} digits") from None
     if not isinstance(obj, dict):
         raise ValueError(f"{what} must be a JSON object, got {type(obj).__name__}")
     return obj
