@@ -1160,6 +1160,19 @@ class Rig:
         return out
 
 
+def burst(rig: Rig, target: str, bodies: list[dict], timeout: float = REPLY_S) -> list[dict | None]:
+    """Send every request of ``bodies`` to ``target`` at once (all queries issued before any reply
+    is read); the decoded replies in order (None: no reply)."""
+    pending = [
+        rig.session.get(rig.key(target), payload=json.dumps(b).encode(), timeout=timeout) for b in bodies
+    ]
+    out: list[dict | None] = []
+    for handler in pending:
+        replies = [json.loads(r.ok.payload.to_bytes()) for r in handler if r.ok is not None]
+        out.append(replies[0] if replies else None)
+    return out
+
+
 def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 

@@ -60,3 +60,29 @@ def test_hostile_command(rig, case):
     outcome = hostile_bus.run_case(case, rig)
     assert outcome.problem is None, f"{case.name}: {outcome.problem}"
     assert outcome.peak_mb < 2048, f"peak RSS {outcome.peak_mb:.0f} MB"
+
+
+def test_a_burst_of_requests_cannot_overfill_the_queues(rig):
+    """Twelve excitations sent at once behind a running one: exactly ``max_queued`` are queued, the
+    rest refused naming the limit; then twelve measurement jobs at once: at most ``max_queued``
+    wait (one more may already run)."""
+    hostile_bus.busy(500.0)(rig)
+    try:
+        replies = hostile_bus.burst(rig, "stage/excite", [{"spec": hostile_bus.spec(1.0)}] * 12)
+        assert all(r is not None for r in replies)
+        accepted = [r for r in replies if r["ok"]]
+        assert len(accepted) == hostile_bus.MAX_QUEUED, replies
+        assert all(f"max_queued = {hostile_bus.MAX_QUEUED}" in r["error"] for r in replies if not r["ok"])
+        assert rig.ask("stage/status")["queued"] == hostile_bus.MAX_QUEUED
+    finally:
+        assert rig.settle() is None
+    hostile_bus.busy(500.0)(rig)
+    try:
+        replies = hostile_bus.burst(rig, "measure/frd", [{}] * 12)
+        accepted = [r for r in replies if r is not None and r["ok"]]
+        assert hostile_bus.MEASURE_MAX_QUEUED <= len(accepted) <= hostile_bus.MEASURE_MAX_QUEUED + 1, replies
+        assert all("max_queued" in r["error"] for r in replies if r is not None and not r["ok"])
+        jobs = rig.ask("measure/status")["jobs"]
+        assert sum(j["state"] == "queued" for j in jobs) <= hostile_bus.MEASURE_MAX_QUEUED
+    finally:
+        assert rig.settle() is None
