@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import logging
 import resource
 import sys
 import tempfile
@@ -27,17 +28,19 @@ def _kind(problem: str) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--verbose", action="store_true", help="print every case as it is judged")
+    parser.add_argument(
+        "--verbose", action="store_true", help="print every case as it is judged, with the error it got"
+    )
     args = parser.parse_args()
     cases = hostile_bus.build_cases()
+    logging.getLogger("stagehil").setLevel(logging.ERROR)  # cancelled jobs are warnings; errors show
 
     def progress(o: hostile_bus.Outcome) -> None:
-        if args.verbose or o.problem:
-            mark = "PROBLEM " if o.problem else ""
-            print(
-                f"  {mark}{o.case.name} ({o.seconds:.2f} s){': ' + o.problem if o.problem else ''}",
-                flush=True,
-            )
+        if o.problem:
+            print(f"  PROBLEM {o.case.name} ({o.seconds:.2f} s): {o.problem}", flush=True)
+        elif args.verbose:
+            said = "accepted" if o.reply and o.reply.get("ok") else str((o.reply or {}).get("error"))[:150]
+            print(f"  {o.case.name} ({o.seconds:.3f} s): {said}", flush=True)
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="stagehil-hostile-bus-") as root:
