@@ -135,7 +135,7 @@ _CONTROL_CATEGORIES = ("Cc", "Zl", "Zp")  # C0, DEL, C1; line separator; paragra
 def control_character(text: str) -> str | None:
     """What makes ``text`` unfit for a name or a log line, or None: the first control character
     (C0, DEL, C1: newlines, NUL, NEL), Unicode line/paragraph separator (U+2028, U+2029) or lone
-    surrogate (not UTF-8: ``"\ud800"``, or a byte smuggled in as ``"\udc80"``), with its index."""
+    surrogate (not UTF-8: ``"\\ud800"``, or a byte smuggled in as ``"\\udc80"``), with its index."""
     import unicodedata
 
     for i, c in enumerate(text):
