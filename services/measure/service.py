@@ -5,16 +5,19 @@ Queryables ``stagehil/measure/<stage>/cmd/<name>`` (JSON in, JSON out):
 - ``frd``     ``{"name"?: str}``: measure the FRD with the default orthogonal multisines;
 - ``spectra`` ``{"name"?: str, "design"?: <stagehil.design/1>}``: scan (with the design's filters
   installed, or none) and compute the error spectra;
-- ``status``  the jobs and their results.
+- ``status``  ``{}``: the jobs and their results.
 
-``frd``/``spectra`` reply at once with a job id; the job runs on a worker thread, one at a time.
+``frd``/``spectra`` reply at once with a job id; the job runs on a worker thread, one at a time;
+at most ``max_queued`` (default ``MAX_QUEUED``) jobs wait behind the running one (a job holds its
+request, a design up to ``bus.MAX_COMMAND_BYTES``), more are refused naming the limit.
 Each dataset is written to ``<data_dir>/<name>.npz`` + ``.json`` sidecar and announced on
 ``stagehil/measure/<stage>/datasets`` as ``{"job", "kind", "name", "path"}``. A failed job (lost
 batches, a refused command) is reported in ``status`` with its reason; nothing partial is written.
 
-A request is refused at once (``{"ok": false, "error": ...}``) for a ``name`` that is not a plain
-file name (a non-empty string without ``/``, ``\\`` or control characters, not starting with ``.``,
-at most 250 bytes), a name already taken (``<name>.npz`` or ``<name>.json`` exists, or a queued or
+A request is refused at once (``{"ok": false, "error": ...}``) for a key it does not take (``KEYS``;
+``frd`` takes ``design`` only as null), a ``name`` that is not a plain file name (a non-empty
+string without ``/``, ``\\``, control characters or lone surrogates, not starting with ``.``, at
+most 250 bytes), a name already taken (``<name>.npz`` or ``<name>.json`` exists, or a queued or
 running job has it: nothing is overwritten), or a ``design`` that is not a JSON object of format
 ``stagehil.design/1``. Every request gets a reply, also when the service fails unexpectedly (the
 traceback goes to its log). Non-finite numbers are sent and written as JSON ``null``.
@@ -46,7 +49,9 @@ from stagehil.safefile import MAX_DEPTH, nesting_depth
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
+KEYS = {"frd": ("name", "design"), "spectra": ("name", "design"), "status": ()}  # frd: design null
 ACTIVE = ("queued", "running")
+MAX_QUEUED = 16  # default cap of the jobs waiting behind the running one
 
 
 def check_name(name: object) -> str:
@@ -115,7 +120,11 @@ class MeasureService:
         data_dir: Path,
         timeout_s: float = 900.0,
         listen: tuple[str, ...] = (),
+        max_queued: int = MAX_QUEUED,
     ) -> None:
+        if isinstance(max_queued, bool) or not isinstance(max_queued, int) or max_queued < 1:
+            raise ValueError(f"max_queued must be an integer >= 1, got {max_queued!r}")
+        self.max_queued = max_queued
         self.listen = tuple(listen)
         self.session, self.stage_id, self.data_dir, self.timeout_s = (
             session,
@@ -161,10 +170,15 @@ class MeasureService:
 
     def _handler(self, command: str):
         def answer(request: dict) -> dict:
+            unknown = sorted(set(request) - set(KEYS[command]))
+            if unknown:
+                raise ValueError(f"unknown key(s) {unknown}; expected {list(KEYS[command])}")
             return self._status() if command == "status" else self._submit(command, request)
 
+        exact = None if command == "status" else bus.measure_key(self.stage_id, f"cmd/{command}")
+
         def handle(query) -> None:
-            bus.answer_query(query, command, answer, log)
+            bus.answer_query(query, command, answer, log, exact)
 
         return handle
 
@@ -174,13 +188,16 @@ class MeasureService:
         if kind == "frd" and request.get("design") is not None:
             raise ValueError("the FRD is measured without filters (G excludes F): no design")
         design = check_design(request.get("design"))
-        n = self._journal.new_number()
         name = request.get("name")
+        if name is not None:
+            check_name(name)
+        with self._lock:  # refused before a job number is reserved (and the journal written)
+            self._check_admission()
+        n = self._journal.new_number()
         name = check_name(name if name is not None else f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
         job = Job(f"{kind}-{n}", kind, name, design=design)
         with self._lock:
-            if self._stopping:
-                raise ValueError("the measurement service is stopping")
+            self._check_admission()
             taken = [j.id for j in self._all.values() if j.name == name and j.state in ACTIVE]
             if taken:
                 raise ValueError(
@@ -194,6 +211,18 @@ class MeasureService:
             self._persist(job)
             self._jobs.put(job)
             return {"ok": True, **job.to_dict()}
+
+    def _check_admission(self) -> None:
+        """ValueError if no job is taken now: the service is stopping, or ``max_queued`` jobs wait
+        (call locked)."""
+        if self._stopping:
+            raise ValueError("the measurement service is stopping")
+        queued = sum(j.state == "queued" for j in self._all.values())
+        if queued >= self.max_queued:
+            raise ValueError(
+                f"refused: {queued} jobs are queued already, this service's limit (max_queued = "
+                f"{self.max_queued}); wait for them to run"
+            )
 
     def _status(self) -> dict:
         with self._lock:
