@@ -289,11 +289,14 @@ def _cmd_measure_serve(args: argparse.Namespace) -> int:
     import zenoh
     from stagehil import bus
     from stagehil.datafile import unwritable_reason
-    from stagehil.measure.service import serve
+    from stagehil.measure.service import MAX_QUEUED, serve
 
     cmd = "measure serve"
     if (code := _bad_stage_id(cmd, args.stage)) is not None:
         return code
+    max_queued = MAX_QUEUED if args.max_queued is None else args.max_queued
+    if max_queued < 1:
+        return _error(cmd, f"--max-queued ({max_queued}) must be >= 1", 2)
     try:
         args.data.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -312,6 +315,7 @@ def _cmd_measure_serve(args: argparse.Namespace) -> int:
             listen=tuple(args.listen),
             connect=tuple(args.connect),
             stop=_stop_on_signals(),
+            max_queued=max_queued,
         )
     except zenoh.ZError as exc:
         return _error(cmd, f"zenoh: {_zenoh_message(exc)}", 2)
@@ -508,6 +512,8 @@ def build_parser() -> argparse.ArgumentParser:
     m_serve = measure_sub.add_parser("serve", help="run the measurement service until SIGINT/SIGTERM")
     m_serve.add_argument("--stage", required=True, help="stage id")
     m_serve.add_argument("--data", type=Path, required=True, help="data directory for the datasets")
+    m_serve.add_argument("--max-queued", type=int, default=None, metavar="N",
+                         help="most jobs waiting behind the running one (default 16)")
     _add_zenoh_arguments(m_serve)
     m_serve.set_defaults(func=_cmd_measure_serve)
 

@@ -167,3 +167,18 @@ def test_a_sigkilled_stage_is_reported_gone_within_3_s(tmp_path):
         assert client_s < 3.0 and service_s < 3.0
     finally:
         stop_all([measure, stage])
+
+
+def test_measure_serve_takes_its_queue_bound_from_the_command_line(tmp_path):
+    measure, port = start_listening(
+        lambda p: ("measure", "serve", "--stage", "mq", "--data", str(tmp_path), "--max-queued", "3",
+                   "--listen", f"tcp/127.0.0.1:{p}"),
+        tmp_path / "measure.log",
+    )  # fmt: skip
+    try:
+        with client_session(port) as session:
+            wait_alive(session, bus.measure_key("mq"))
+            status = query(session, bus.measure_key("mq", "cmd/status"))
+        assert status["ok"] and status["max_queued"] == 3, status
+    finally:
+        stop_all([measure])

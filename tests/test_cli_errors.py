@@ -94,6 +94,13 @@ def test_stage_run_refuses_unusable_queue_bounds(capsys, flag, value):
     assert code == 2 and err.startswith(f"stagehil stage run: error: {flag} ({value}) must be"), err
 
 
+def test_measure_serve_refuses_an_unusable_queue_bound(capsys, tmp_path):
+    args = ("measure", "serve", "--stage", "s1", "--data", str(tmp_path), "--max-queued", "0")
+    code, err = _run(capsys, *args)
+    assert code == 2 and err.startswith("stagehil measure serve: error: --max-queued (0) must be >= 1"), err
+    assert not list(tmp_path.iterdir())  # refused before the journal is opened
+
+
 @pytest.mark.parametrize(
     ("out", "fragment"),
     [("missing/dir/frd.npz", "does not exist"), ("frd.mat", "written as .npz")],

@@ -234,6 +234,7 @@ class MeasureService:
                 "pid": os.getpid(),
                 "listen": list(self.listen),
                 "data_dir": str(self.data_dir),
+                "max_queued": self.max_queued,
                 "jobs": [j.to_dict() for j in self._all.values()],
             }
 
@@ -294,8 +295,10 @@ def serve(
     listen: tuple[str, ...] = (),
     connect: tuple[str, ...] = (),
     stop: threading.Event | None = None,
+    max_queued: int = MAX_QUEUED,
 ) -> None:
-    """Run the measurement service for ``stage_id`` until ``stop`` is set.
+    """Run the measurement service for ``stage_id`` until ``stop`` is set (at most ``max_queued``
+    jobs waiting behind the running one).
 
     Raises ``bus.DuplicateIdError`` if a measurement service for this stage is alive on the bus;
     warns if nobody can reach it (no endpoint) or a connect endpoint is unreachable."""
@@ -307,7 +310,7 @@ def serve(
         bus.refuse_duplicate(
             session, bus.measure_key(stage_id), bus.measure_key(stage_id, "cmd/status"), what
         )
-        service = MeasureService(session, stage_id, data_dir, listen=tuple(listen))
+        service = MeasureService(session, stage_id, data_dir, listen=tuple(listen), max_queued=max_queued)
         log.info("measurement service for stage %s, data in %s", stage_id, data_dir)
         try:
             stop.wait()
