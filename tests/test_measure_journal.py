@@ -153,3 +153,38 @@ def test_serve_with_a_damaged_journal_is_bad_input(capsys, tmp_path):
     code = main(["measure", "serve", "--stage", "s1", "--data", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == 2 and f"{JOURNAL_NAME}: the job journal cannot be read" in err, err
+
+
+def test_status_keeps_the_last_jobs_as_the_journal_does(tmp_path, monkeypatch):
+    """A long run does not grow ``status`` without bound: the oldest ended jobs are forgotten beyond
+    ``MAX_JOBS`` (here 3), the queued one never; ids go on counting."""
+    import zenoh
+    from stagehil.measure import journal
+    from stagehil.measure import service as measure_service
+
+    monkeypatch.setattr(measure_service, "MAX_JOBS", 3)
+    monkeypatch.setattr(journal, "MAX_JOBS", 3)
+    data = tmp_path / "data"
+    data.mkdir()
+    ended = [
+        {
+            "job": f"frd-{n}",
+            "kind": "frd",
+            "name": f"f{n}",
+            "state": "done",
+            "path": f"f{n}.npz",
+            "error": None,
+        }
+        for n in (1, 2, 3)
+    ]
+    _journal(data, ended, 4)
+    with zenoh.open(bus.zenoh_config("peer")) as session:
+        service = MeasureService(session, "u2", data, timeout_s=1.0)
+        try:
+            reply = service._submit("frd", {"name": "f4"})
+            assert reply["ok"] and reply["job"] == "frd-4", reply
+            ids = [j["job"] for j in service._status()["jobs"]]
+            assert ids == ["frd-2", "frd-3", "frd-4"], ids
+        finally:
+            service.close()
+    assert [j["job"] for j in JobJournal(data).jobs] == ["frd-2", "frd-3", "frd-4"]

@@ -44,7 +44,7 @@ from stagehil.dataset import dataset_exists, dataset_name_reason
 from stagehil.measure.campaign import measure_dataset
 from stagehil.measure.client import ExperimentEndedError, StageClient
 from stagehil.measure.comparison import describe
-from stagehil.measure.journal import JobJournal
+from stagehil.measure.journal import MAX_JOBS, JobJournal
 from stagehil.safefile import MAX_DEPTH, nesting_depth
 
 log = logging.getLogger(__name__)
@@ -208,9 +208,17 @@ class MeasureService:
                     f"dataset {name!r} exists in {self.data_dir}; not overwritten, choose another name"
                 )
             self._all[job.id] = job
+            self._forget_oldest_ended()
             self._persist(job)
             self._jobs.put(job)
             return {"ok": True, **job.to_dict()}
+
+    def _forget_oldest_ended(self) -> None:
+        """Keep the last ``MAX_JOBS`` jobs, as the journal does, so ``status`` stays bounded in a
+        long run; queued and running jobs are never dropped (call locked)."""
+        excess = len(self._all) - MAX_JOBS
+        for job_id in [j.id for j in self._all.values() if j.state not in ACTIVE][: max(excess, 0)]:
+            del self._all[job_id]
 
     def _check_admission(self) -> None:
         """ValueError if no job is taken now: the service is stopping, or ``max_queued`` jobs wait
