@@ -233,7 +233,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     design = None
     if getattr(args, "filter", None) is not None:
         try:
-            design = check_design(load_json_file(args.filter))
+            design = check_design(load_json_file(args.filter), None if args.force_design else args.stage)
         except OSError as exc:
             return _error(cmd, f"--filter {args.filter}: {exc.strerror or exc}", 2)
         except json.JSONDecodeError as exc:

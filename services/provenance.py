@@ -52,3 +52,19 @@ def design_provenance(frd_paths: Sequence[Path | str], spectra_path: Path | str)
     spectra = dataset_origin(spectra_path)
     stages = sorted({o["stage"] for o in [*frd, spectra] if o["stage"] is not None})
     return {"frd": frd, "spectra": spectra, "stages": stages}
+
+
+def design_mismatches(design: dict, stage_id: str, stage_axes: Sequence[str]) -> list[str]:
+    """Why design result ``design`` was not made for stage ``stage_id`` with axes ``stage_axes``:
+    another axis set (its ``axes``), or data of other stages only (its ``provenance.stages``; a
+    robust design made from several stages is made for each of them). Empty if it was."""
+    out = []
+    axes = design.get("axes")
+    if isinstance(axes, list) and set(axes) != set(stage_axes):
+        out.append(f"the design was made for axes {axes}, this stage has {list(stage_axes)}")
+    provenance = design.get("provenance")
+    stages = provenance.get("stages") if isinstance(provenance, dict) else None
+    if isinstance(stages, list) and stages and stage_id not in stages:
+        names = ", ".join(str(s) for s in stages)
+        out.append(f"the design was made from data of stage {names}, this is stage {stage_id}")
+    return out

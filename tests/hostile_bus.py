@@ -857,6 +857,27 @@ def build_cases() -> list[Case]:
         fragment="its digest differs",
     )
     add(
+        "measure/spectra: design made for another stage",
+        "design",
+        "measure/spectra",
+        lazy(lambda: {"design": edited_design(lambda d: d.update(provenance={"stages": ["elsewhere"]}))()}),
+        fragment="stage elsewhere",
+    )
+    add(
+        "measure/spectra: design made for another stage, forced",
+        "design",
+        "measure/spectra",
+        lazy(
+            lambda: {
+                "design": edited_design(
+                    lambda d: d.update(provenance={"stages": ["elsewhere"]}, force=True)
+                )(),
+                "name": "forced-design",
+            }
+        ),
+        ACCEPTED,
+    )
+    add(
         "measure/spectra: a genuine design",
         "design",
         "measure/spectra",

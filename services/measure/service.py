@@ -39,12 +39,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from stagehil import bus, formats
+from stagehil.axes import AXES
 from stagehil.datafile import json_safe
 from stagehil.dataset import dataset_exists, dataset_name_reason
 from stagehil.measure.campaign import measure_dataset
 from stagehil.measure.client import ExperimentEndedError, StageClient
 from stagehil.measure.comparison import describe
 from stagehil.measure.journal import MAX_JOBS, JobJournal
+from stagehil.provenance import design_mismatches
 from stagehil.safefile import MAX_DEPTH, nesting_depth
 
 log = logging.getLogger(__name__)
@@ -63,12 +65,17 @@ def check_name(name: object) -> str:
     return name
 
 
-def check_design(design: object) -> dict | None:
+def check_design(design: object, stage_id: str | None = None) -> dict | None:
     """The ``design`` of a request: absent (None) or a ``stagehil.design/1`` result whose optimized
-    filters are certified ``stable`` (ValueError otherwise: the stage would refuse it anyway)."""
+    filters are certified ``stable`` and, given ``stage_id`` and unless it says ``"force": true``,
+    that was made for that stage (its axes, the stage of its data). ValueError otherwise: the stage
+    would refuse it anyway."""
     if design is None:
         return None
     formats.read_design(design, "optimized")
+    forced = isinstance(design, dict) and design.get("force") is True
+    if stage_id is not None and not forced and (mismatches := design_mismatches(design, stage_id, AXES)):
+        raise ValueError("; ".join(mismatches) + " (the stage refuses it; install it there with force)")
     return design
 
 
@@ -187,7 +194,7 @@ class MeasureService:
             raise ValueError(f"the request is nested more than {MAX_DEPTH} levels deep")
         if kind == "frd" and request.get("design") is not None:
             raise ValueError("the FRD is measured without filters (G excludes F): no design")
-        design = check_design(request.get("design"))
+        design = check_design(request.get("design"), self.stage_id)
         name = request.get("name")
         if name is not None:
             check_name(name)

@@ -44,6 +44,7 @@ from stagehil.axes import AXES
 from stagehil.discrete import discretize
 from stagehil.filters import FilterBank
 from stagehil.multisine import MultisineSpec
+from stagehil.provenance import design_mismatches
 from stagehil.safefile import control_character
 from stagehil.stage.model import closed_loop_matrix
 from stagehil.stage.publisher import SignalPublisher
@@ -338,7 +339,7 @@ class StageService:
             unknown = [a for a in bank.axes if a not in AXES]
             if unknown:
                 raise ValueError(f"'filters.optimized' has axes {unknown} that this stage does not have")
-            mismatches = self._design_mismatches(request)
+            mismatches = design_mismatches(request, self.stage_id, AXES)
             if mismatches and not force:
                 return {
                     "ok": False,
@@ -428,19 +429,6 @@ class StageService:
     def _publish_records(self, records: list[dict]) -> None:
         for record in records:
             self.publisher.finish(record)
-
-    def _design_mismatches(self, request: dict) -> list[str]:
-        """Why a design result was not made for this stage (its axis set, the stage of its data)."""
-        out = []
-        axes = request.get("axes")
-        if isinstance(axes, list) and set(axes) != set(AXES):
-            out.append(f"the design was made for axes {axes}, this stage has {list(AXES)}")
-        provenance = request.get("provenance")
-        stages = provenance.get("stages") if isinstance(provenance, dict) else None
-        if isinstance(stages, list) and stages and self.stage_id not in stages:  # robust: one of several
-            names = ", ".join(str(s) for s in stages)
-            out.append(f"the design was made from data of stage {names}, this is stage {self.stage_id}")
-        return out
 
     def _filter_refusal(self, locked: bool = False) -> dict | None:
         if not locked:
