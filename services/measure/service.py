@@ -47,7 +47,6 @@ from stagehil.measure.client import ExperimentEndedError, StageClient
 from stagehil.measure.comparison import describe
 from stagehil.measure.journal import MAX_JOBS, JobJournal
 from stagehil.provenance import design_mismatches
-from stagehil.safefile import MAX_DEPTH, nesting_depth
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
@@ -190,8 +189,6 @@ class MeasureService:
         return handle
 
     def _submit(self, kind: str, request: dict) -> dict:
-        if nesting_depth(request) > MAX_DEPTH:
-            raise ValueError(f"the request is nested more than {MAX_DEPTH} levels deep")
         if kind == "frd" and request.get("design") is not None:
             raise ValueError("the FRD is measured without filters (G excludes F): no design")
         design = check_design(request.get("design"), self.stage_id)
