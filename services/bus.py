@@ -347,6 +347,13 @@ def decode_json(payload: bytes | None, what: str = "payload") -> dict:
     return obj
 
 
+def check_keys(request: dict, allowed: Sequence[str]) -> None:
+    """ValueError naming the keys of a command's ``request`` that are not in ``allowed``."""
+    unknown = sorted(set(request) - set(allowed))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown}; expected {list(allowed)}")
+
+
 def clip_error(text: str, limit: int = MAX_ERROR_CHARS) -> str:
     """``text`` if at most ``limit`` characters, else its head and tail around a note of how much
     was left out (an error must not echo megabytes of what it was sent)."""

@@ -176,9 +176,7 @@ class MeasureService:
 
     def _handler(self, command: str):
         def answer(request: dict) -> dict:
-            unknown = sorted(set(request) - set(KEYS[command]))
-            if unknown:
-                raise ValueError(f"unknown key(s) {unknown}; expected {list(KEYS[command])}")
+            bus.check_keys(request, KEYS[command])
             return self._status() if command == "status" else self._submit(command, request)
 
         exact = None if command == "status" else bus.measure_key(self.stage_id, f"cmd/{command}")

@@ -139,12 +139,6 @@ class Experiment:
         return out
 
 
-def _check_keys(request: dict, allowed: tuple[str, ...]) -> None:
-    unknown = sorted(set(request) - set(allowed))
-    if unknown:
-        raise ValueError(f"unknown key(s) {unknown}; expected {list(allowed)}")
-
-
 def _experiment_name(request: dict) -> str | None:
     """The requested experiment name (None: the stage picks one); ValueError if it is not usable."""
     name = request.get("experiment")
@@ -257,7 +251,7 @@ class StageService:
     def cmd_scan(self, request: dict) -> dict:
         """Queue the 8-region scan, its regions started on the floor vibration's period (so every
         scan sees the same disturbance, apart from noise)."""
-        _check_keys(request, ("experiment",))
+        bus.check_keys(request, ("experiment",))
         name = _experiment_name(request)
         with self._plan_lock:
             name = self._admit("scan", name)
@@ -270,7 +264,7 @@ class StageService:
 
     def cmd_excite(self, request: dict) -> dict:
         """Queue an excitation experiment: ``{"spec": <stagehil.multisine/1>, "experiment": name?}``."""
-        _check_keys(request, ("spec", "experiment"))
+        bus.check_keys(request, ("spec", "experiment"))
         name = _experiment_name(request)
         if "spec" not in request:
             raise ValueError("missing 'spec' (a stagehil.multisine/1 object)")
@@ -392,7 +386,7 @@ class StageService:
         its record after its batches. Reply ``{"ok": true, "cancelled": [{"experiment", "was":
         "queued" | "running"}]}``; an experiment that is not queued or running is refused by name.
         """
-        _check_keys(request, ("experiment", "all"))
+        bus.check_keys(request, ("experiment", "all"))
         everything = request.get("all", False)
         if everything is not True and everything is not False:
             raise ValueError(f"'all' must be true or false, got {everything!r}")
@@ -448,7 +442,7 @@ class StageService:
 
     def cmd_status(self, request: dict) -> dict:
         """The stage's state, limits, filter and history; the request takes no keys."""
-        _check_keys(request, ())
+        bus.check_keys(request, ())
         with self._lock:
             current = self._current.summary() if self._current else None
             failure = self.failure()
