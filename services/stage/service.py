@@ -139,6 +139,14 @@ class Experiment:
         return out
 
 
+def _flag(request: dict, key: str) -> bool:
+    """The boolean ``request[key]`` (absent: False); ValueError if it is not true or false."""
+    value = request.get(key, False)
+    if value is not True and value is not False:
+        raise ValueError(f"'{key}' must be true or false, got {value!r}")
+    return value
+
+
 def _experiment_name(request: dict) -> str | None:
     """The requested experiment name (None: the stage picks one); ValueError if it is not usable."""
     name = request.get("experiment")
@@ -310,12 +318,7 @@ class StageService:
         for another axis set or from another stage's data (its ``axes`` and ``provenance``, see
         ``stagehil.provenance``). What was installed, and from where, is in ``status["design"]``.
         """
-        clear = request.get("clear", False)
-        if clear is not True and clear is not False:
-            raise ValueError(f"'clear' must be true or false, got {clear!r}")
-        force = request.get("force", False)
-        if force is not True and force is not False:
-            raise ValueError(f"'force' must be true or false, got {force!r}")
+        clear, force = _flag(request, "clear"), _flag(request, "force")
         bank, design = None, None
         if not clear:
             if request.get("format") != formats.DESIGN:
@@ -387,9 +390,7 @@ class StageService:
         "queued" | "running"}]}``; an experiment that is not queued or running is refused by name.
         """
         bus.check_keys(request, ("experiment", "all"))
-        everything = request.get("all", False)
-        if everything is not True and everything is not False:
-            raise ValueError(f"'all' must be true or false, got {everything!r}")
+        everything = _flag(request, "all")
         name = request.get("experiment")
         if everything == (name is not None):
             raise ValueError('give either "experiment": <name> or "all": true')
