@@ -19,26 +19,11 @@ import time
 import pytest
 import zenoh
 from stagehil import bus
-from zenoh_helpers import REPO, client_session, query, start_listening, stop_all, wait_alive
+from zenoh_helpers import REPO, client_session, multisine_spec, query, start_listening, stop_all, wait_alive
 
 RATE = 10000.0
 EXAMPLE = REPO / "examples" / "bus_subscriber.py"
 pytestmark = pytest.mark.slow
-
-
-def _spec(seconds: int) -> dict:
-    lines = [1, 2, 3]
-    return {
-        "format": "stagehil.multisine/1",
-        "rate_hz": RATE,
-        "period_samples": int(RATE),
-        "periods": seconds,
-        "transient_periods": 0,
-        "inputs": ["z"],
-        "lines": lines,
-        "amplitudes": [[1e-6] * len(lines)],
-        "phases": [[0.0] * len(lines)],
-    }
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +103,8 @@ def _run(port: int, stage: str, seconds: int, *slow: tuple[str, ...]) -> tuple[d
     try:
         with client_session(port) as session:
             wait_alive(session, bus.stage_key(stage))
-            reply = query(session, bus.stage_cmd_key(stage, "excite"), {"spec": _spec(seconds)})
+            spec = multisine_spec(seconds, RATE)
+            reply = query(session, bus.stage_cmd_key(stage, "excite"), {"spec": spec})
             assert reply["ok"], reply
             fast, *slow_results = (_result(p, 120) for p in subs)
             status = query(session, bus.stage_cmd_key(stage, "status"))
@@ -150,7 +136,7 @@ def test_a_slow_callback_subscriber_is_not_cut_off(stages):
     try:
         with client_session(port) as session:
             wait_alive(session, bus.stage_key("bf"))
-            reply = query(session, bus.stage_cmd_key("bf", "excite"), {"spec": _spec(seconds)})
+            reply = query(session, bus.stage_cmd_key("bf", "excite"), {"spec": multisine_spec(seconds, RATE)})
             assert reply["ok"], reply
             cb.wait(120)
             status = query(session, bus.stage_cmd_key("bf", "status"))

@@ -15,7 +15,7 @@ import time
 import pytest
 from stagehil import bus
 from stagehil.measure.client import StageClient, StageError
-from zenoh_helpers import REPO, client_session, query, start_listening, stop_all, wait_alive
+from zenoh_helpers import REPO, client_session, multisine_spec, query, start_listening, stop_all, wait_alive
 
 pytestmark = pytest.mark.slow
 PAUSE_S = 20.0
@@ -38,20 +38,6 @@ with zenoh.open(bus.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"])) as session:
     client.close()
 print(json.dumps({**outcome, "end": time.time()}), flush=True)
 """
-
-
-def _spec(seconds: int, rate: float = 5000.0) -> dict:
-    return {
-        "format": "stagehil.multisine/1",
-        "rate_hz": rate,
-        "period_samples": int(rate),
-        "periods": seconds,
-        "transient_periods": 0,
-        "inputs": ["z"],
-        "lines": [1, 2, 3],
-        "amplitudes": [[1e-6] * 3],
-        "phases": [[0.0] * 3],
-    }
 
 
 def _stage(tmp_path, sid: str):
@@ -89,7 +75,7 @@ def test_paused_client_and_paused_stage_end_the_measurement(tmp_path):
             wait_alive(session, bus.stage_key("pc"))
             wait_alive(session, bus.stage_key("ps"))
             paused_client = subprocess.Popen(
-                [sys.executable, "-c", CLIENT, str(p_pc), "pc", json.dumps(_spec(6))],
+                [sys.executable, "-c", CLIENT, str(p_pc), "pc", json.dumps(multisine_spec(6, 5000.0))],
                 cwd=REPO,
                 stdout=subprocess.PIPE,
                 text=True,
@@ -100,7 +86,7 @@ def test_paused_client_and_paused_stage_end_the_measurement(tmp_path):
 
             def wait_on_ps() -> None:
                 try:
-                    client.run("excite", {"spec": _spec(6)}, timeout_s=900)
+                    client.run("excite", {"spec": multisine_spec(6, 5000.0)}, timeout_s=900)
                     outcome["ok"] = True
                 except StageError as exc:
                     outcome["error"] = str(exc)

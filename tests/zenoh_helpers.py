@@ -118,6 +118,23 @@ def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout
     raise AssertionError(f"no reply from {key}: {[str(r.err.payload.to_string()) for r in replies if r.err]}")
 
 
+def multisine_spec(seconds: int, rate_hz: float) -> dict:
+    """A ``stagehil.multisine/1`` spec on ``z``: ``seconds`` periods of 1 s at ``rate_hz``, lines 1-3
+    of amplitude 1e-6, zero phases."""
+    lines = [1, 2, 3]
+    return {
+        "format": "stagehil.multisine/1",
+        "rate_hz": rate_hz,
+        "period_samples": int(rate_hz),
+        "periods": seconds,
+        "transient_periods": 0,
+        "inputs": ["z"],
+        "lines": lines,
+        "amplitudes": [[1e-6] * len(lines)],
+        "phases": [[0.0] * len(lines)],
+    }
+
+
 class BatchCollector:
     """Subscribes to a stage's signals and end-of-experiment records and keeps them all, the way
     the README's example subscriber does: a FIFO channel handler read on a thread of its own
