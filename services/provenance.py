@@ -30,7 +30,7 @@ def dataset_origin(path: Path | str) -> dict:
     path = Path(path)
     origin: dict = {"file": path.name, "stage": None, "kind": None, "created": None, "sha256": None}
     try:
-        if path.with_suffix(".json").is_symlink():
+        if dataset.sidecar_path(path).is_symlink():
             return origin
         meta = dataset.load_sidecar(path)
     except (DataError, OSError, ValueError):
