@@ -18,49 +18,22 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import zenoh
 from stagehil import bus
+from zenoh_helpers import REPO, client_session, free_port, multisine_spec, query, wait_alive
 
 RATE = 10000.0
-REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "bus_subscriber.py"
 
 
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _spec(seconds: int) -> dict:
-    return {
-        "format": "stagehil.multisine/1",
-        "rate_hz": RATE,
-        "period_samples": int(RATE),
-        "periods": seconds,
-        "transient_periods": 0,
-        "inputs": ["z"],
-        "lines": [1, 2, 3],
-        "amplitudes": [[1e-6] * 3],
-        "phases": [[0.0] * 3],
-    }
-
-
-def _query(session, key: str, payload: dict | None = None) -> dict:
-    for reply in session.get(key, payload=bus.encode_json(payload or {}), timeout=20.0):
-        if reply.ok is not None:
-            return bus.decode_json(reply.ok.payload.to_bytes())
-    raise RuntimeError(f"no reply from {key}")
-
-
 def _run(paced: bool, counts: list[int], seconds: int) -> None:
-    port = _port()
+    port = free_port()
     args = ["stage", "run", "--id", "bench", "--rate", str(RATE), "--listen", f"tcp/127.0.0.1:{port}"]
     stage = subprocess.Popen(
         [sys.executable, "-m", "stagehil.cli", *args, *(["--paced"] if paced else [])],
@@ -69,14 +42,8 @@ def _run(paced: bool, counts: list[int], seconds: int) -> None:
     )
     mode = "paced" if paced else "free-running"
     try:
-        with zenoh.open(bus.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"])) as session:
-            deadline = time.monotonic() + 120
-            while not any(
-                r.ok is not None for r in session.liveliness().get(bus.stage_key("bench"), timeout=1)
-            ):
-                if time.monotonic() > deadline:
-                    raise RuntimeError("the stage did not come up")
-                time.sleep(0.2)
+        with client_session(port) as session:
+            wait_alive(session, bus.stage_key("bench"), timeout=120)
             for n in counts:
                 subs = [
                     subprocess.Popen(
@@ -96,13 +63,15 @@ def _run(paced: bool, counts: list[int], seconds: int) -> None:
                 for sub in subs:
                     if sub.stdout.readline().strip() != "ready":
                         raise RuntimeError("a subscriber did not start")
-                reply = _query(session, bus.stage_cmd_key("bench", "excite"), {"spec": _spec(seconds)})
+                reply = query(
+                    session, bus.stage_cmd_key("bench", "excite"), {"spec": multisine_spec(seconds, RATE)}
+                )
                 if not reply.get("ok"):
                     raise RuntimeError(reply)
                 results = [
                     json.loads(sub.communicate(timeout=300)[0].strip().splitlines()[-1]) for sub in subs
                 ]
-                history = _query(session, bus.stage_cmd_key("bench", "status"))["history"][-1]
+                history = query(session, bus.stage_cmd_key("bench", "status"))["history"][-1]
                 print(
                     f"{mode}, {n} subscriber(s), {seconds} s of stage time: the stage took "
                     f"{history['wall_s']:.2f} s wall ({seconds / history['wall_s']:.1f}x real time)"
