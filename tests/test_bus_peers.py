@@ -49,17 +49,29 @@ def _wait_log(path, fragment: str, timeout: float = 30.0) -> str:
     raise AssertionError(f"{fragment!r} not in {path}: {text}")
 
 
-def test_a_second_service_with_a_live_id_is_refused(tmp_path):
+def _stage_and_measure(tmp_path, sid: str, *stage_flags: str):
+    """Stage ``sid`` (``stagehil stage run`` with ``stage_flags``) and its measurement service
+    (data in ``tmp_path/data``), each listening on a loopback port: ``(stage, port, measure, port)``."""
     stage, p_stage = start_listening(
-        lambda p: ("stage", "run", "--id", "d1", "--listen", f"tcp/127.0.0.1:{p}"), tmp_path / "stage.log"
+        lambda p: ("stage", "run", "--id", sid, *stage_flags, "--listen", f"tcp/127.0.0.1:{p}"),
+        tmp_path / "stage.log",
     )
-    measure, p_measure = start_listening(
-        lambda p: (
-            "measure", "serve", "--stage", "d1", "--data", str(tmp_path / "data"),
-            "--listen", f"tcp/127.0.0.1:{p}", "--connect", f"tcp/127.0.0.1:{p_stage}",
-        ),
-        tmp_path / "measure.log",
-    )  # fmt: skip
+    try:
+        measure, p_measure = start_listening(
+            lambda p: (
+                "measure", "serve", "--stage", sid, "--data", str(tmp_path / "data"),
+                "--listen", f"tcp/127.0.0.1:{p}", "--connect", f"tcp/127.0.0.1:{p_stage}",
+            ),
+            tmp_path / "measure.log",
+        )  # fmt: skip
+    except BaseException:
+        stop_all([stage])
+        raise
+    return stage, p_stage, measure, p_measure
+
+
+def test_a_second_service_with_a_live_id_is_refused(tmp_path):
+    stage, p_stage, measure, p_measure = _stage_and_measure(tmp_path, "d1")
     try:
         with client_session(p_stage, p_measure) as session:
             wait_alive(session, bus.stage_key("d1"))
@@ -113,17 +125,7 @@ def test_unreachable_endpoints_and_unreachable_services_are_reported(tmp_path):
 def test_a_sigkilled_stage_is_reported_gone_within_3_s(tmp_path):
     """A paced stage (so that experiments take wall time) is SIGKILLed while the measurement
     service runs a scan on it and a client in this process waits for an experiment."""
-    stage, p_stage = start_listening(
-        lambda p: ("stage", "run", "--id", "k1", "--paced", "--listen", f"tcp/127.0.0.1:{p}"),
-        tmp_path / "stage.log",
-    )
-    measure, p_measure = start_listening(
-        lambda p: (
-            "measure", "serve", "--stage", "k1", "--data", str(tmp_path / "data"),
-            "--listen", f"tcp/127.0.0.1:{p}", "--connect", f"tcp/127.0.0.1:{p_stage}",
-        ),
-        tmp_path / "measure.log",
-    )  # fmt: skip
+    stage, p_stage, measure, p_measure = _stage_and_measure(tmp_path, "k1", "--paced")
     try:
         with client_session(p_stage, p_measure) as session:
             wait_alive(session, bus.stage_key("k1"))
