@@ -156,7 +156,7 @@ def bad_name_reason(name: str) -> str | None:
     bad = control_character(name)
     if bad:
         return f"the name {name!r} contains {bad}"
-    if "/" in name or "\0" in name:
+    if "/" in name:
         return f"the name {name!r} contains '/'"
     return None
 
