@@ -10,10 +10,10 @@ from pathlib import Path
 
 def _cmd_fmu_build(args: argparse.Namespace) -> int:
     from stagehil.safefile import unwritable_reason
-    from stagehil.stage.fmu_build import FmuBuildError, build_fmu
+    from stagehil.stage.fmu_build import FmuBuildError, build_fmu, fmu_copy_path
 
-    if args.out is not None:  # checked before compiling (build_fmu's rule for where the copy goes)
-        target = args.out / "stage.fmu" if args.out.is_dir() or args.out.suffix != ".fmu" else args.out
+    if args.out is not None:  # checked before compiling
+        target = fmu_copy_path(args.out)
         problem = unwritable_reason(target) if target.parent.is_dir() else None
         if problem:
             return _error("fmu build", problem, 2)

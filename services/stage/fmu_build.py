@@ -459,6 +459,13 @@ def _compile_into(work: Path, params: StageParams, digest: str) -> Path:
     return fmu
 
 
+def fmu_copy_path(out: Path | str) -> Path:
+    """Where :func:`build_fmu` copies the FMU for ``out``: ``out`` itself if it ends in ``.fmu`` and
+    is not a directory, else ``out/stage.fmu``."""
+    out = Path(out)
+    return out / f"{MODEL_IDENTIFIER}.fmu" if out.is_dir() or out.suffix != ".fmu" else out
+
+
 def build_fmu(out: Path | None = None, params: Path | None = None, *, cache_dir: Path | None = None) -> Path:
     """Build (or fetch from the cache) the stage FMU and return the path of the ``.fmu``.
 
@@ -486,9 +493,7 @@ def build_fmu(out: Path | None = None, params: Path | None = None, *, cache_dir:
             if work.exists():
                 shutil.rmtree(work, ignore_errors=True)
     if out is not None:
-        out = Path(out)
-        if out.is_dir() or out.suffix != ".fmu":
-            out = out / fmu.name
+        out = fmu_copy_path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
         write_atomic(out, fmu.read_bytes())  # never through a symlink planted at out
         return out
