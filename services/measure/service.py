@@ -45,13 +45,12 @@ from stagehil.dataset import dataset_exists, dataset_name_reason
 from stagehil.measure.campaign import measure_dataset
 from stagehil.measure.client import ExperimentEndedError, StageClient
 from stagehil.measure.comparison import describe
-from stagehil.measure.journal import MAX_JOBS, JobJournal
+from stagehil.measure.journal import ACTIVE, MAX_JOBS, JobJournal
 from stagehil.provenance import design_mismatches
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
 KEYS = {"frd": ("name", "design"), "spectra": ("name", "design"), "status": ()}  # frd: design null
-ACTIVE = ("queued", "running")
 MAX_QUEUED = 16  # default cap of the jobs waiting behind the running one
 
 
