@@ -37,10 +37,10 @@ class JobJournal:
         self.path = Path(directory) / JOURNAL_NAME
         self._lock = threading.Lock()
         self.next, self.jobs = self._load()
-        if any(j.get("state") in ACTIVE for j in self.jobs):
-            for job in self.jobs:
-                if job.get("state") in ACTIVE:
-                    job["state"], job["error"] = "failed", RESTARTED
+        left = [j for j in self.jobs if j.get("state") in ACTIVE]  # by the previous process
+        for job in left:
+            job["state"], job["error"] = "failed", RESTARTED
+        if left:
             self._write()
 
     def _load(self) -> tuple[int, list[dict]]:
