@@ -64,14 +64,15 @@ def main() -> None:
               f"{loop.max_filter_sections} sections here):")
         steps = round(args.seconds * RATE)
         for per_axis in (0, 4, 8, 16, 32, 64, 200):
-            loop.install_filter(_bank(per_axis))
+            bank = _bank(per_axis)
+            loop.install_filter(bank)
             plan = hold_plan("h", RATE, loop.position, np.zeros((steps, 6)))
             t0 = time.perf_counter()
             loop.run(plan, batch_samples=50, on_batch=lambda b: None)
             us = (time.perf_counter() - t0) / steps * 1e6
             sections = 6 * per_axis
             cost = loop.step_muladds_per_s(sections)
-            verdict = "within" if cost <= MAX_STEP_MULADDS_PER_S and per_axis <= 32 else "refused"
+            verdict = "within" if loop.filter_limit_error(bank) is None else "refused"  # the stage's rule
             print(f"  {sections:5d} sections ({per_axis:3d} per axis): {us:7.1f} us/sample "
                   f"(period {1e6 / RATE:.0f} us), {cost:.3g} multiply-adds/s: {verdict}")
 
