@@ -15,12 +15,11 @@ import argparse
 import math
 import os
 
-import numpy as np
-from stagehil.discrete import discretize
 from stagehil.filters import FilterBank, Resonance
 from stagehil.stage.fmu_build import build_fmu
-from stagehil.stage.model import closed_loop_matrix, load_stage_params
-from stagehil.stage.runner import LoopBatch, StageLoop, filter_state_space
+from stagehil.stage.model import load_stage_params
+from stagehil.stage.runner import LoopBatch, StageLoop
+from stagehil.stage.service import closed_loop_radius
 from stagehil.stage.trajectory import Plan, scan_plan
 
 FILTER_AXES = ("x", "y", "theta_z", "theta_y")
@@ -70,15 +69,7 @@ def main() -> None:
     for rate in (5000.0, 10000.0):
         batch = max(1, round(args.batch_ms * 1e-3 * rate))
         with StageLoop(params, rate_hz=rate, fmu_path=fmu) as loop:
-            rho = np.max(
-                np.abs(
-                    np.linalg.eigvals(
-                        closed_loop_matrix(
-                            params, rate, loop.controller, filter_state_space(discretize(bank, rate))
-                        )
-                    )
-                )
-            )
+            rho = closed_loop_radius(loop, bank)
             for label, b in (("no filter", None), ("3 x 4 filters", bank)):
                 loop.install_filter(b)
                 best = None
