@@ -45,14 +45,12 @@ from stagehil.dataset import dataset_exists, dataset_name_reason
 from stagehil.measure.campaign import measure_dataset
 from stagehil.measure.client import ExperimentEndedError, StageClient
 from stagehil.measure.comparison import describe
-from stagehil.measure.journal import MAX_JOBS, JobJournal
+from stagehil.measure.journal import ACTIVE, MAX_JOBS, JobJournal
 from stagehil.provenance import design_mismatches
-from stagehil.safefile import MAX_DEPTH, nesting_depth
 
 log = logging.getLogger(__name__)
 COMMANDS = ("frd", "spectra", "status")
 KEYS = {"frd": ("name", "design"), "spectra": ("name", "design"), "status": ()}  # frd: design null
-ACTIVE = ("queued", "running")
 MAX_QUEUED = 16  # default cap of the jobs waiting behind the running one
 
 
@@ -177,9 +175,7 @@ class MeasureService:
 
     def _handler(self, command: str):
         def answer(request: dict) -> dict:
-            unknown = sorted(set(request) - set(KEYS[command]))
-            if unknown:
-                raise ValueError(f"unknown key(s) {unknown}; expected {list(KEYS[command])}")
+            bus.check_keys(request, KEYS[command])
             return self._status() if command == "status" else self._submit(command, request)
 
         exact = None if command == "status" else bus.measure_key(self.stage_id, f"cmd/{command}")
@@ -190,8 +186,6 @@ class MeasureService:
         return handle
 
     def _submit(self, kind: str, request: dict) -> dict:
-        if nesting_depth(request) > MAX_DEPTH:
-            raise ValueError(f"the request is nested more than {MAX_DEPTH} levels deep")
         if kind == "frd" and request.get("design") is not None:
             raise ValueError("the FRD is measured without filters (G excludes F): no design")
         design = check_design(request.get("design"), self.stage_id)

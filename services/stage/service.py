@@ -139,10 +139,12 @@ class Experiment:
         return out
 
 
-def _check_keys(request: dict, allowed: tuple[str, ...]) -> None:
-    unknown = sorted(set(request) - set(allowed))
-    if unknown:
-        raise ValueError(f"unknown key(s) {unknown}; expected {list(allowed)}")
+def _flag(request: dict, key: str) -> bool:
+    """The boolean ``request[key]`` (absent: False); ValueError if it is not true or false."""
+    value = request.get(key, False)
+    if value is not True and value is not False:
+        raise ValueError(f"'{key}' must be true or false, got {value!r}")
+    return value
 
 
 def _experiment_name(request: dict) -> str | None:
@@ -257,7 +259,7 @@ class StageService:
     def cmd_scan(self, request: dict) -> dict:
         """Queue the 8-region scan, its regions started on the floor vibration's period (so every
         scan sees the same disturbance, apart from noise)."""
-        _check_keys(request, ("experiment",))
+        bus.check_keys(request, ("experiment",))
         name = _experiment_name(request)
         with self._plan_lock:
             name = self._admit("scan", name)
@@ -270,7 +272,7 @@ class StageService:
 
     def cmd_excite(self, request: dict) -> dict:
         """Queue an excitation experiment: ``{"spec": <stagehil.multisine/1>, "experiment": name?}``."""
-        _check_keys(request, ("spec", "experiment"))
+        bus.check_keys(request, ("spec", "experiment"))
         name = _experiment_name(request)
         if "spec" not in request:
             raise ValueError("missing 'spec' (a stagehil.multisine/1 object)")
@@ -316,12 +318,7 @@ class StageService:
         for another axis set or from another stage's data (its ``axes`` and ``provenance``, see
         ``stagehil.provenance``). What was installed, and from where, is in ``status["design"]``.
         """
-        clear = request.get("clear", False)
-        if clear is not True and clear is not False:
-            raise ValueError(f"'clear' must be true or false, got {clear!r}")
-        force = request.get("force", False)
-        if force is not True and force is not False:
-            raise ValueError(f"'force' must be true or false, got {force!r}")
+        clear, force = _flag(request, "clear"), _flag(request, "force")
         bank, design = None, None
         if not clear:
             if request.get("format") != formats.DESIGN:
@@ -392,10 +389,8 @@ class StageService:
         its record after its batches. Reply ``{"ok": true, "cancelled": [{"experiment", "was":
         "queued" | "running"}]}``; an experiment that is not queued or running is refused by name.
         """
-        _check_keys(request, ("experiment", "all"))
-        everything = request.get("all", False)
-        if everything is not True and everything is not False:
-            raise ValueError(f"'all' must be true or false, got {everything!r}")
+        bus.check_keys(request, ("experiment", "all"))
+        everything = _flag(request, "all")
         name = request.get("experiment")
         if everything == (name is not None):
             raise ValueError('give either "experiment": <name> or "all": true')
@@ -448,7 +443,7 @@ class StageService:
 
     def cmd_status(self, request: dict) -> dict:
         """The stage's state, limits, filter and history; the request takes no keys."""
-        _check_keys(request, ())
+        bus.check_keys(request, ())
         with self._lock:
             current = self._current.summary() if self._current else None
             failure = self.failure()
