@@ -1,5 +1,6 @@
 """The Zenoh side of ``/stages``: who is alive (liveliness tokens), their status (the existing
-``cmd/status`` queryables) and the stage's ``cmd/filter``, its reply passed on as it is."""
+``cmd/status`` queryables) and the stage's ``cmd/filter`` and ``cmd/cancel``, their replies passed
+on as they are."""
 
 from __future__ import annotations
 
@@ -77,22 +78,11 @@ def overview(session, timeout_s: float) -> list[dict]:
     ]
 
 
-def send_cancel(session, stage_id: str, payload: dict, timeout_s: float) -> dict:
-    """Send ``cmd/cancel`` and return the stage's reply (``{"ok": true, "cancelled"}`` or ``{"ok":
-    false, "error"}``) unchanged; StageUnavailableError if nobody answers."""
-    key = bus.stage_cmd_key(stage_id, "cancel")
+def send_command(session, stage_id: str, command: str, payload: dict, timeout_s: float) -> dict:
+    """Send the stage's ``cmd/<command>`` (``filter``, ``cancel``) and return its reply (``{"ok":
+    true, ...}`` or ``{"ok": false, "error"}``) unchanged; StageUnavailableError if nobody answers."""
+    key = bus.stage_cmd_key(stage_id, command)
     (answer,) = query_all(session, [key], payload, timeout_s)
     if answer is None:
         raise StageUnavailableError(f"stage {stage_id} did not answer {key} within {timeout_s} s")
-    return answer
-
-
-def send_filter(session, stage_id: str, payload: dict, timeout_s: float) -> dict:
-    """Send ``cmd/filter`` and return the stage's reply (``{"ok": true, "filter"}`` or ``{"ok":
-    false, "error"}``) unchanged; StageUnavailableError if nobody answers."""
-    (answer,) = query_all(session, [bus.stage_cmd_key(stage_id, "filter")], payload, timeout_s)
-    if answer is None:
-        raise StageUnavailableError(
-            f"stage {stage_id} did not answer {bus.stage_cmd_key(stage_id, 'filter')} within {timeout_s} s"
-        )
     return answer

@@ -55,6 +55,16 @@ def _require_alive(svc: Service, stage_id: str) -> None:
         )
 
 
+def _ask_stage(svc: Service, stage_id: str, command: str, payload: dict, timeout_s: float) -> dict:
+    """The stage's reply to ``cmd/<command>``, as it is; 404 if the stage is not alive, 503 if it
+    does not answer within ``timeout_s`` (s)."""
+    _require_alive(svc, stage_id)
+    try:
+        return zstages.send_command(svc.session, stage_id, command, payload, timeout_s)
+    except zstages.StageUnavailableError as exc:
+        raise HTTPException(503, str(exc)) from None
+
+
 def public_measurement(job: dict) -> MeasurementJobOut:
     request, result = job["request"], job["result"] or {}
     return MeasurementJobOut(
@@ -206,11 +216,7 @@ def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> Deployment
         payload = formats.with_bank_installed(certified_result(svc, body.design, body.which), body.which)
         if body.force:
             payload = {**payload, "force": True}
-    _require_alive(svc, stage_id)
-    try:
-        reply = zstages.send_filter(svc.session, stage_id, payload, FILTER_TIMEOUT_S)
-    except zstages.StageUnavailableError as exc:
-        raise HTTPException(503, str(exc)) from None
+    reply = _ask_stage(svc, stage_id, "filter", payload, FILTER_TIMEOUT_S)
     dep = svc.store.add_deployment(stage_id, design_id, which, clear, bool(reply.get("ok")), reply)
     if not reply.get("ok"):
         raise HTTPException(409, str(reply.get("error")))
@@ -234,11 +240,7 @@ def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> Deployment
 )
 def cancel(stage_id: StageIdPath, body: CancelIn, svc: ServiceDep) -> CancelOut:
     payload = {"all": True} if isinstance(body, CancelAllIn) else {"experiment": body.experiment}
-    _require_alive(svc, stage_id)
-    try:
-        reply = zstages.send_cancel(svc.session, stage_id, payload, CANCEL_TIMEOUT_S)
-    except zstages.StageUnavailableError as exc:
-        raise HTTPException(503, str(exc)) from None
+    reply = _ask_stage(svc, stage_id, "cancel", payload, CANCEL_TIMEOUT_S)
     if not reply.get("ok"):
         raise HTTPException(409, str(reply.get("error")))
     return CancelOut.model_validate({"stage": stage_id, "cancelled": reply.get("cancelled", [])})
