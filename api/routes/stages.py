@@ -208,12 +208,12 @@ def cancel_measurement(stage_id: StageIdPath, job_id: JobIdPath, svc: ServiceDep
 )
 def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> DeploymentOut:
     _stage_key(stage_id)
-    clear, design_id = isinstance(body, ClearIn), getattr(body, "design", None)
-    which = getattr(body, "which", None)
-    if isinstance(body, ClearIn):
+    clear = isinstance(body, ClearIn)
+    design_id, which = (None, None) if clear else (body.design, body.which)
+    if clear:
         payload: dict = {"clear": True}
     else:
-        payload = formats.with_bank_installed(certified_result(svc, body.design, body.which), body.which)
+        payload = formats.with_bank_installed(certified_result(svc, design_id, which), which)
         if body.force:
             payload = {**payload, "force": True}
     reply = _ask_stage(svc, stage_id, "filter", payload, FILTER_TIMEOUT_S)
