@@ -6,7 +6,7 @@ import secrets
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from stagehil.api.jobs import DesignJobs, MeasurementJobs
 from stagehil.api.schemas import ErrorOut
@@ -32,6 +32,8 @@ def service(request: Request) -> Service:
 
 
 ServiceDep = Annotated[Service, Depends(service)]
+Limit = Annotated[int, Query(ge=1, le=500)]  # the page size of a listing
+Offset = Annotated[int, Query(ge=0, le=2**62)]  # the rows of a listing skipped before its page
 
 
 def require_token(

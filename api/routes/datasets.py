@@ -9,10 +9,10 @@ import shutil
 from pathlib import Path
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, File, Form, HTTPException, Query, UploadFile
+from fastapi import APIRouter, Depends, File, Form, HTTPException, UploadFile
 from fastapi import Path as PathParam
 from fastapi.responses import StreamingResponse
-from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
+from stagehil.api.deps import AUTH_RESPONSES, Limit, Offset, Service, ServiceDep, error, require_token
 from stagehil.api.ingest import metadata, read_dataset
 from stagehil.api.schemas import DatasetOut, DatasetPage
 from stagehil.api.store import ID_PATTERNS, STAGE_ID_PATTERN, new_id
@@ -128,8 +128,8 @@ def list_datasets(
     svc: ServiceDep,
     kind: Literal["frd", "spectra"] | None = None,
     stage: str | None = None,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> DatasetPage:
     items, total = svc.store.list_datasets(kind, stage, limit, offset)
     return DatasetPage(items=[public(d) for d in items], total=total, limit=limit, offset=offset)

@@ -12,7 +12,7 @@ from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse, StreamingResponse
 from stagehil import formats
-from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
+from stagehil.api.deps import AUTH_RESPONSES, Limit, Offset, Service, ServiceDep, error, require_token
 from stagehil.api.schemas import DesignIn, DesignJobOut, DesignJobPage, DiscreteFilterBankOut, FilterBankOut
 from stagehil.api.store import FINAL, ID_PATTERNS, new_id
 from stagehil.design.config import ConfigError, config_from_dict
@@ -127,8 +127,8 @@ def submit(body: DesignIn, svc: ServiceDep) -> DesignJobOut:
 @router.get("", response_model=DesignJobPage, summary="List design jobs (paged, without results)")
 def list_designs(
     svc: ServiceDep,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> DesignJobPage:
     jobs, total = svc.store.list_jobs("design", None, limit, offset)
     items = []

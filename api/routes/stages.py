@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi import APIRouter, Depends, HTTPException
 from fastapi import Path as PathParam
 from stagehil import bus, formats
 from stagehil.api import stages as zstages
-from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
+from stagehil.api.deps import AUTH_RESPONSES, Limit, Offset, Service, ServiceDep, error, require_token
 from stagehil.api.routes.designs import certified_result
 from stagehil.api.schemas import (
     CancelAllIn,
@@ -131,8 +131,8 @@ def measure(stage_id: StageIdPath, body: MeasurementIn, svc: ServiceDep) -> Meas
 def list_measurements(
     svc: ServiceDep,
     stage_id: StageIdPath,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> MeasurementJobPage:
     jobs, total = svc.store.list_jobs("measurement", stage_id, limit, offset)
     return MeasurementJobPage(
@@ -269,8 +269,8 @@ def public_deployment(dep: dict) -> DeploymentOut:
 def list_deployments(
     svc: ServiceDep,
     stage_id: StageIdPath,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> DeploymentPage:
     items, total = svc.store.list_deployments(stage_id, limit, offset)
     return DeploymentPage(
