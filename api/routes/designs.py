@@ -34,19 +34,22 @@ SSE_EVENT_SCHEMA = {  # one event (Open API 3.1: the schema of a text/event-stre
 KEEPALIVE_S = 15.0
 
 
-def public(job: dict, last: dict | None, count: int) -> DesignJobOut:
+def progress_view(row: dict) -> dict:
+    """A recorded CCP iterate as the API shows it (``ProgressOut``, the ``progress`` event's data)."""
+    return {"iteration": row["k"]} | {k: row[k] for k in ("gamma", "step_s", "rows", "note")}
+
+
+def public(job: dict, last: dict | None) -> DesignJobOut:
+    """The public view of a design job; ``last``: its latest recorded iterate (None before the first)."""
     request = job["request"]
-    progress = None
-    if last is not None:
-        progress = {k: last[k] for k in ("gamma", "step_s", "rows", "note")} | {"iteration": last["k"]}
     return DesignJobOut(
         id=job["id"],
         state=job["state"],
         frd=request["frd"],
         spectra=request["spectra"],
         config=request["config"],
-        progress=progress,
-        iterations=count,
+        progress=None if last is None else progress_view(last),
+        iterations=0 if last is None else last["seq"] + 1,
         error=job["error"],
         cancel_requested=job["cancel"],
         engine_s=job["engine_s"],
@@ -64,10 +67,8 @@ def load_job(svc: Service, job_id: str, with_result: bool = True) -> dict:
     return job
 
 
-def job_view(svc: Service, job_id: str, with_result: bool = True) -> DesignJobOut:
-    job = load_job(svc, job_id, with_result)
-    last = svc.store.last_progress(job_id)
-    return public(job, last, 0 if last is None else last["seq"] + 1)
+def job_view(svc: Service, job_id: str) -> DesignJobOut:
+    return public(load_job(svc, job_id), svc.store.last_progress(job_id))
 
 
 def certified_result(svc: Service, job_id: str, which: str) -> dict:
@@ -131,10 +132,7 @@ def list_designs(
     offset: Offset = 0,
 ) -> DesignJobPage:
     jobs, total = svc.store.list_jobs("design", None, limit, offset)
-    items = []
-    for job in jobs:
-        last = svc.store.last_progress(job["id"])
-        items.append(public(job, last, 0 if last is None else last["seq"] + 1))
+    items = [public(job, svc.store.last_progress(job["id"])) for job in jobs]
     return DesignJobPage(items=items, total=total, limit=limit, offset=offset)
 
 
@@ -192,8 +190,7 @@ async def events(
                 yield _event("state", {"state": state})
             for r in rows:
                 seen = r["seq"]
-                data = {"iteration": r["k"], "gamma": r["gamma"], "step_s": r["step_s"], "rows": r["rows"]}
-                yield _event("progress", data | {"note": r["note"]}, r["seq"])
+                yield _event("progress", progress_view(r), r["seq"])
             if job["state"] in FINAL:
                 yield _event(
                     job["state"], {"state": job["state"], "error": job["error"], "engine_s": job["engine_s"]}
