@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 from stagehil import bus
-from stagehil.stack.status import parse_token
+from stagehil.stack.status import live_tokens, status_key
 
 STAGE_TOKENS = "stagehil/stage/*"
 ALIVE_POLL_S = 0.2  # how often is_alive asks again while the token is missing
@@ -20,11 +20,7 @@ class StageUnavailableError(RuntimeError):
 
 def alive(session, pattern: str, timeout_s: float) -> list[str]:
     """The ids of the liveliness tokens matching ``pattern`` (``stagehil/<role>/*``), sorted."""
-    ids = set()
-    for reply in session.liveliness().get(pattern, timeout=timeout_s):
-        if reply.ok is not None and (parsed := parse_token(str(reply.ok.key_expr))) is not None:
-            ids.add(parsed[1])
-    return sorted(ids)
+    return sorted({stage for _, stage in live_tokens(session, pattern, timeout_s)})
 
 
 def is_alive(session, stage_id: str, timeout_s: float) -> bool:
@@ -64,15 +60,13 @@ def overview(session, timeout_s: float) -> list[dict]:
     stages = alive(session, STAGE_TOKENS, timeout_s)
     measures = alive(session, MEASURE_TOKENS, timeout_s)
     ids = sorted(set(stages) | set(measures))
-    keys = [bus.stage_cmd_key(i, "status") for i in stages] + [
-        bus.measure_key(i, "cmd/status") for i in measures
-    ]
+    keys = [status_key("stage", i) for i in stages] + [status_key("measure", i) for i in measures]
     replies = dict(zip(keys, query_all(session, keys, {}, timeout_s), strict=True))
     return [
         {
             "id": i,
-            "stage": {"alive": i in stages, "status": replies.get(bus.stage_cmd_key(i, "status"))},
-            "measurement": {"alive": i in measures, "status": replies.get(bus.measure_key(i, "cmd/status"))},
+            "stage": {"alive": i in stages, "status": replies.get(status_key("stage", i))},
+            "measurement": {"alive": i in measures, "status": replies.get(status_key("measure", i))},
         }
         for i in ids
     ]

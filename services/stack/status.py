@@ -33,22 +33,27 @@ def parse_token(key: str) -> tuple[str, str] | None:
     return None
 
 
-def live_services(session, timeout_s: float = 2.0, with_status: bool = True) -> list[Live]:
-    """Every live stage and measurement service visible from ``session``, sorted by token."""
+def live_tokens(session, pattern: str = LIVELINESS_ROOT, timeout_s: float = 2.0) -> set[tuple[str, str]]:
+    """``(kind, stage id)`` of every liveliness token matching ``pattern`` seen within ``timeout_s`` (s)."""
     found: set[tuple[str, str]] = set()
-    for reply in session.liveliness().get(LIVELINESS_ROOT, timeout=timeout_s):
+    for reply in session.liveliness().get(pattern, timeout=timeout_s):
         if reply.ok is not None and (parsed := parse_token(str(reply.ok.key_expr))) is not None:
             found.add(parsed)
+    return found
+
+
+def status_key(kind: str, stage: str) -> str:
+    """The ``cmd/status`` queryable of a live service of ``kind`` stage | measure."""
+    return bus.stage_cmd_key(stage, "status") if kind == "stage" else bus.measure_key(stage, "cmd/status")
+
+
+def live_services(session, timeout_s: float = 2.0, with_status: bool = True) -> list[Live]:
+    """Every live stage and measurement service visible from ``session``, sorted by token."""
     out = []
-    for kind, stage in sorted(found):
+    for kind, stage in sorted(live_tokens(session, timeout_s=timeout_s)):
         status = None
         if with_status:
-            key = (
-                bus.stage_cmd_key(stage, "status")
-                if kind == "stage"
-                else bus.measure_key(stage, "cmd/status")
-            )
-            for reply in session.get(key, payload=bus.encode_json({}), timeout=timeout_s):
+            for reply in session.get(status_key(kind, stage), payload=bus.encode_json({}), timeout=timeout_s):
                 if reply.ok is not None:
                     try:
                         status = json.loads(reply.ok.payload.to_bytes())
