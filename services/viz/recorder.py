@@ -132,20 +132,17 @@ def drain(
                 recorder.flush()
             time.sleep(idle_s)
             continue
-        attachment = sample.attachment
-        recorder.ingest(
-            str(sample.key_expr),
-            sample.payload.to_bytes(),
-            None if attachment is None else attachment.to_bytes(),
-        )
+        _ingest(recorder, sample)
     while (sample := subscriber.try_recv()) is not None:
-        attachment = sample.attachment
-        recorder.ingest(
-            str(sample.key_expr),
-            sample.payload.to_bytes(),
-            None if attachment is None else attachment.to_bytes(),
-        )
+        _ingest(recorder, sample)
     recorder.flush()
+
+
+def _ingest(recorder: StageRecorder, sample: zenoh.Sample) -> None:
+    attachment = sample.attachment
+    recorder.ingest(
+        str(sample.key_expr), sample.payload.to_bytes(), None if attachment is None else attachment.to_bytes()
+    )
 
 
 def start_grpc_server(port: int, timeout_s: float = 30.0) -> subprocess.Popen:
