@@ -78,24 +78,11 @@ def sensitivity_figure(
                 linewidth=WIDTH[setting],
                 label=SETTING_LABEL[setting],
             )
-        if axis in curves.s_max:
-            ax.semilogx(
-                f,
-                20 * np.log10(curves.s_max[axis]),
-                color=mpl("bound"),
-                linestyle="--",
-                linewidth=1.0,
-                label="1/|w_s|",
-            )
-        if axis in curves.s_min:
-            ax.semilogx(
-                f,
-                20 * np.log10(curves.s_min[axis]),
-                color=mpl("bound_vu"),
-                linestyle="--",
-                linewidth=1.0,
-                label="1/|w_u|",
-            )
+        bounds = ((curves.s_max, "bound", "1/|w_s|"), (curves.s_min, "bound_vu", "1/|w_u|"))
+        for bound, colour, label in bounds:
+            if axis in bound:
+                s_db = 20 * np.log10(bound[axis])
+                ax.semilogx(f, s_db, color=mpl(colour), linestyle="--", linewidth=1.0, label=label)
         _resonance_lines(ax, resonances.get(axis, ()))
         ax.set_ylabel(f"|S| {axis} (dB)")
         ax.grid(True, which="both", alpha=0.3)
