@@ -12,7 +12,9 @@ import dataclasses
 import os
 import stat
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from stagehil.datafile import DataError, suffix_of
 from stagehil.frd import FRD
@@ -63,13 +65,18 @@ def read_dataset(path: Path, kind: str | None = None, source: str | None = None)
     except OSError as exc:
         raise DataError(f"{where}: {exc.strerror or exc}") from None
     kind = kind or detect_kind(path)
+    obj = named(FRD.load if kind == "frd" else Spectra.load, path, source)
+    return obj if source is None else dataclasses.replace(obj, source=source)
+
+
+def named(call: Callable[[Any], Any], path: Path | str, source: str | None) -> Any:
+    """``call(path)``, a DataError it raises naming ``source`` instead of the path (None: as it is)."""
     try:
-        obj = FRD.load(path) if kind == "frd" else Spectra.load(path)
+        return call(path)
     except DataError as exc:
         if source is None:
             raise
         raise DataError(str(exc).replace(str(path), source)) from None
-    return obj if source is None else dataclasses.replace(obj, source=source)
 
 
 def metadata(obj: FRD | Spectra) -> dict:

@@ -29,7 +29,7 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from stagehil.api.ingest import metadata, read_dataset
+from stagehil.api.ingest import metadata, named, read_dataset
 from stagehil.api.store import Store, new_id
 from stagehil.safefile import sha256_of
 
@@ -62,16 +62,6 @@ def _warm() -> int:
     import stagehil.design.engine  # noqa: F401
 
     return os.getpid()
-
-
-def _renamed(check, path: str, source: str) -> None:
-    """``check(path)``, its DataError naming ``source`` instead of the stored path."""
-    from stagehil.datafile import DataError
-
-    try:
-        check(path)
-    except DataError as exc:
-        raise DataError(str(exc).replace(path, source)) from None
 
 
 def run_design_job(
@@ -114,7 +104,7 @@ def run_design_job(
             frd_objs = [read_dataset(Path(p), "frd", source) for p, source in frds]
             spec = read_dataset(Path(spectra[0]), "spectra", spectra[1])
             for path, source in [*frds, spectra]:  # a measured dataset's file must match its sidecar
-                _renamed(check_sidecar, path, source)
+                named(check_sidecar, path, source)
             check_inputs(frd_objs, spec, cfg)  # the bounds stagehil design checks before it runs
             record = load_scan_record(Path(spectra[0]))  # the time-domain prediction, as stagehil design
             result = design(frd_objs, spec, cfg, progress=progress, record=record)
