@@ -20,8 +20,6 @@ from stagehil.datafile import DataError, suffix_of
 from stagehil.frd import FRD
 from stagehil.spectra import Spectra
 
-KINDS = ("frd", "spectra")
-
 
 def detect_kind(path: Path) -> str:
     """``"frd"`` or ``"spectra"`` from the file's keys (or CSV header). A file too damaged to tell
