@@ -89,8 +89,3 @@ def log_frequency_index(freq_hz: np.ndarray) -> np.ndarray:
     if np.any(~(f > 0)):
         raise ValueError("log_frequency needs frequencies > 0 Hz")
     return np.round(LOG_FREQUENCY_SCALE * np.log10(f)).astype(np.int64)
-
-
-def frequency_of_index(index: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`log_frequency_index` (Hz, to 1 micro-decade)."""
-    return 10.0 ** (np.asarray(index, dtype=float) / LOG_FREQUENCY_SCALE)
