@@ -127,7 +127,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             for s in group:
                 run = runs[s]
                 print()
-                print(demo.format_table(result, run))
+                rows = demo.table_rows(result, run)  # loads the three scans once for both
+                print(demo.format_table(result, run, rows))
                 for which in ("initial", "optimized"):
                     cert = result["stability"][which]
                     print(f"certificate ({which}): {cert['verdict']} - {cert['reason']}")
@@ -136,7 +137,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 print(f"report: {paths['md']} (and {paths['rrd']})")
                 if recording is not None:
                     print(f"recording: {recording}")
-                summary[s] = demo.summary(result, run, paths, recording)
+                summary[s] = demo.summary(result, run, rows, paths, recording)
         write_json_atomic(out / "summary.json", summary)
     except (demo.DemoError, RuntimeError, ValueError, OSError) as exc:
         return _error("demo", exc, 1)

@@ -45,7 +45,6 @@ class StageRun:
     datasets: dict[str, str] = field(default_factory=dict)  # frd, without, initial, optimized -> id
     files: dict[str, Path] = field(default_factory=dict)
     comparison: dict[str, dict] = field(default_factory=dict)  # initial, optimized -> measured vs predicted
-    rms: dict[str, dict[str, float]] = field(default_factory=dict)  # scan -> axis -> RMS (m, rad)
     installed: dict[str, dict | None] = field(default_factory=dict)  # scan -> the bank the stage ran
 
 
@@ -215,16 +214,21 @@ def design_groups(stages: tuple[str, ...], robust: bool) -> list[tuple[str, ...]
     return [stages] if robust else [(s,) for s in stages]
 
 
-def summary(result: dict, run: StageRun, report: dict[str, Path], recording: Path | None) -> dict:
-    """What ``summary.json`` keeps of one stage: Table I (measured and predicted), certificates, paths."""
-    rows = {
-        name: {"rms": rms, "measured_pct": meas, "time_domain_pct": td, "steady_state_pct": ss}
-        for name, rms, meas, td, ss in table_rows(result, run)
-    }
+Row = tuple[str, dict[str, float], float | None, float | None, float | None]
+
+
+def summary(
+    result: dict, run: StageRun, rows: list[Row], report: dict[str, Path], recording: Path | None
+) -> dict:
+    """What ``summary.json`` keeps of one stage: Table I (``rows``, measured and predicted),
+    certificates, paths."""
     return {
         "design_job": run.design_job,
         "datasets": run.datasets,
-        "table": rows,
+        "table": {
+            name: {"rms": rms, "measured_pct": meas, "time_domain_pct": td, "steady_state_pct": ss}
+            for name, rms, meas, td, ss in rows
+        },
         "certificates": {w: result["stability"][w]["verdict"] for w in ("initial", "optimized")},
         "installed": run.installed,
         "report": {k: str(v) for k, v in report.items()},
@@ -232,9 +236,7 @@ def summary(result: dict, run: StageRun, report: dict[str, Path], recording: Pat
     }
 
 
-def table_rows(
-    result: dict, run: StageRun
-) -> list[tuple[str, dict[str, float], float | None, float | None, float | None]]:
+def table_rows(result: dict, run: StageRun) -> list[Row]:
     """Table I rows ``(name, measured RMS per axis, measured %, time-domain %, steady-state %)``."""
     from stagehil.design.metrics import rms_over_regions
     from stagehil.spectra import Spectra
@@ -244,7 +246,6 @@ def table_rows(
     for key in ("without", "initial", "optimized"):
         spectra = Spectra.load(run.files[key]).select(axes)
         rms = dict(zip(axes, rms_over_regions(spectra.spectra).tolist(), strict=True))
-        run.rms[key] = rms
         if key == "without":
             rows.append(("without", rms, 100.0, 100.0, 100.0))
             continue
@@ -258,9 +259,9 @@ def table_rows(
     return rows
 
 
-def format_table(result: dict, run: StageRun) -> str:
-    """Table I of one stage: measured RMS per axis (nm / nrad) and the normalized Frobenius figure,
-    measured against the time-domain and steady-state predictions."""
+def format_table(result: dict, run: StageRun, rows: list[Row]) -> str:
+    """Table I of one stage (``rows``): measured RMS per axis (nm / nrad) and the normalized
+    Frobenius figure, measured against the time-domain and steady-state predictions."""
     axes = result["axes"]
     unit = {a: 1e9 for a in axes}
     head = "".join(f"{'e_' + a:>11}" for a in axes)
@@ -268,7 +269,7 @@ def format_table(result: dict, run: StageRun) -> str:
         f"stage {run.stage}: measured RMS over all regions in nm (translations) and nrad (rotations)",
         f"{'':10}{head}   {'measured':>9} {'pred. time':>11} {'pred. steady':>13}",
     ]
-    for name, rms, meas, td, ss in table_rows(result, run):
+    for name, rms, meas, td, ss in rows:
         cells = "".join(f"{rms[a] * unit[a]:>11.4g}" for a in axes)
 
         def f(v: float | None) -> str:
