@@ -1,12 +1,13 @@
 """The Zenoh side of ``/stages``: who is alive (liveliness tokens), their status (the existing
-``cmd/status`` queryables) and the stage's ``cmd/filter``, its reply passed on as it is."""
+``cmd/status`` queryables) and the stage's ``cmd/filter`` and ``cmd/cancel``, their replies passed
+on as they are."""
 
 from __future__ import annotations
 
 import time
 
 from stagehil import bus
-from stagehil.stack.status import parse_token
+from stagehil.stack.status import live_tokens, status_key
 
 STAGE_TOKENS = "stagehil/stage/*"
 ALIVE_POLL_S = 0.2  # how often is_alive asks again while the token is missing
@@ -19,11 +20,7 @@ class StageUnavailableError(RuntimeError):
 
 def alive(session, pattern: str, timeout_s: float) -> list[str]:
     """The ids of the liveliness tokens matching ``pattern`` (``stagehil/<role>/*``), sorted."""
-    ids = set()
-    for reply in session.liveliness().get(pattern, timeout=timeout_s):
-        if reply.ok is not None and (parsed := parse_token(str(reply.ok.key_expr))) is not None:
-            ids.add(parsed[1])
-    return sorted(ids)
+    return sorted({stage for _, stage in live_tokens(session, pattern, timeout_s)})
 
 
 def is_alive(session, stage_id: str, timeout_s: float) -> bool:
@@ -63,36 +60,23 @@ def overview(session, timeout_s: float) -> list[dict]:
     stages = alive(session, STAGE_TOKENS, timeout_s)
     measures = alive(session, MEASURE_TOKENS, timeout_s)
     ids = sorted(set(stages) | set(measures))
-    keys = [bus.stage_cmd_key(i, "status") for i in stages] + [
-        bus.measure_key(i, "cmd/status") for i in measures
-    ]
+    keys = [status_key("stage", i) for i in stages] + [status_key("measure", i) for i in measures]
     replies = dict(zip(keys, query_all(session, keys, {}, timeout_s), strict=True))
     return [
         {
             "id": i,
-            "stage": {"alive": i in stages, "status": replies.get(bus.stage_cmd_key(i, "status"))},
-            "measurement": {"alive": i in measures, "status": replies.get(bus.measure_key(i, "cmd/status"))},
+            "stage": {"alive": i in stages, "status": replies.get(status_key("stage", i))},
+            "measurement": {"alive": i in measures, "status": replies.get(status_key("measure", i))},
         }
         for i in ids
     ]
 
 
-def send_cancel(session, stage_id: str, payload: dict, timeout_s: float) -> dict:
-    """Send ``cmd/cancel`` and return the stage's reply (``{"ok": true, "cancelled"}`` or ``{"ok":
-    false, "error"}``) unchanged; StageUnavailableError if nobody answers."""
-    key = bus.stage_cmd_key(stage_id, "cancel")
+def send_command(session, stage_id: str, command: str, payload: dict, timeout_s: float) -> dict:
+    """Send the stage's ``cmd/<command>`` (``filter``, ``cancel``) and return its reply (``{"ok":
+    true, ...}`` or ``{"ok": false, "error"}``) unchanged; StageUnavailableError if nobody answers."""
+    key = bus.stage_cmd_key(stage_id, command)
     (answer,) = query_all(session, [key], payload, timeout_s)
     if answer is None:
         raise StageUnavailableError(f"stage {stage_id} did not answer {key} within {timeout_s} s")
-    return answer
-
-
-def send_filter(session, stage_id: str, payload: dict, timeout_s: float) -> dict:
-    """Send ``cmd/filter`` and return the stage's reply (``{"ok": true, "filter"}`` or ``{"ok":
-    false, "error"}``) unchanged; StageUnavailableError if nobody answers."""
-    (answer,) = query_all(session, [bus.stage_cmd_key(stage_id, "filter")], payload, timeout_s)
-    if answer is None:
-        raise StageUnavailableError(
-            f"stage {stage_id} did not answer {bus.stage_cmd_key(stage_id, 'filter')} within {timeout_s} s"
-        )
     return answer

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi import APIRouter, Depends, HTTPException
 from fastapi import Path as PathParam
 from stagehil import bus, formats
 from stagehil.api import stages as zstages
-from stagehil.api.deps import AUTH_RESPONSES, Service, ServiceDep, error, require_token
+from stagehil.api.deps import AUTH_RESPONSES, Limit, Offset, Service, ServiceDep, error, require_token
 from stagehil.api.routes.designs import certified_result
 from stagehil.api.schemas import (
     CancelAllIn,
@@ -53,6 +53,16 @@ def _require_alive(svc: Service, stage_id: str) -> None:
         raise HTTPException(
             404, f"stage {stage_id} is not alive on the bus (no token {bus.stage_key(stage_id)})"
         )
+
+
+def _ask_stage(svc: Service, stage_id: str, command: str, payload: dict, timeout_s: float) -> dict:
+    """The stage's reply to ``cmd/<command>``, as it is; 404 if the stage is not alive, 503 if it
+    does not answer within ``timeout_s`` (s)."""
+    _require_alive(svc, stage_id)
+    try:
+        return zstages.send_command(svc.session, stage_id, command, payload, timeout_s)
+    except zstages.StageUnavailableError as exc:
+        raise HTTPException(503, str(exc)) from None
 
 
 def public_measurement(job: dict) -> MeasurementJobOut:
@@ -121,8 +131,8 @@ def measure(stage_id: StageIdPath, body: MeasurementIn, svc: ServiceDep) -> Meas
 def list_measurements(
     svc: ServiceDep,
     stage_id: StageIdPath,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> MeasurementJobPage:
     jobs, total = svc.store.list_jobs("measurement", stage_id, limit, offset)
     return MeasurementJobPage(
@@ -198,19 +208,15 @@ def cancel_measurement(stage_id: StageIdPath, job_id: JobIdPath, svc: ServiceDep
 )
 def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> DeploymentOut:
     _stage_key(stage_id)
-    clear, design_id = isinstance(body, ClearIn), getattr(body, "design", None)
-    which = getattr(body, "which", None)
-    if isinstance(body, ClearIn):
+    clear = isinstance(body, ClearIn)
+    design_id, which = (None, None) if clear else (body.design, body.which)
+    if clear:
         payload: dict = {"clear": True}
     else:
-        payload = formats.with_bank_installed(certified_result(svc, body.design, body.which), body.which)
+        payload = formats.with_bank_installed(certified_result(svc, design_id, which), which)
         if body.force:
             payload = {**payload, "force": True}
-    _require_alive(svc, stage_id)
-    try:
-        reply = zstages.send_filter(svc.session, stage_id, payload, FILTER_TIMEOUT_S)
-    except zstages.StageUnavailableError as exc:
-        raise HTTPException(503, str(exc)) from None
+    reply = _ask_stage(svc, stage_id, "filter", payload, FILTER_TIMEOUT_S)
     dep = svc.store.add_deployment(stage_id, design_id, which, clear, bool(reply.get("ok")), reply)
     if not reply.get("ok"):
         raise HTTPException(409, str(reply.get("error")))
@@ -234,11 +240,7 @@ def deploy(stage_id: StageIdPath, body: FilterIn, svc: ServiceDep) -> Deployment
 )
 def cancel(stage_id: StageIdPath, body: CancelIn, svc: ServiceDep) -> CancelOut:
     payload = {"all": True} if isinstance(body, CancelAllIn) else {"experiment": body.experiment}
-    _require_alive(svc, stage_id)
-    try:
-        reply = zstages.send_cancel(svc.session, stage_id, payload, CANCEL_TIMEOUT_S)
-    except zstages.StageUnavailableError as exc:
-        raise HTTPException(503, str(exc)) from None
+    reply = _ask_stage(svc, stage_id, "cancel", payload, CANCEL_TIMEOUT_S)
     if not reply.get("ok"):
         raise HTTPException(409, str(reply.get("error")))
     return CancelOut.model_validate({"stage": stage_id, "cancelled": reply.get("cancelled", [])})
@@ -267,8 +269,8 @@ def public_deployment(dep: dict) -> DeploymentOut:
 def list_deployments(
     svc: ServiceDep,
     stage_id: StageIdPath,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> DeploymentPage:
     items, total = svc.store.list_deployments(stage_id, limit, offset)
     return DeploymentPage(
