@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 def _cmd_fmu_build(args: argparse.Namespace) -> int:
-    from stagehil.safefile import unwritable_reason
+    from stagehil.safefile import InputLimitError, unwritable_reason
     from stagehil.stage.fmu_build import FmuBuildError, build_fmu, fmu_copy_path
 
     if args.out is not None:  # checked before compiling
@@ -21,8 +21,8 @@ def _cmd_fmu_build(args: argparse.Namespace) -> int:
         path = build_fmu(out=args.out, params=args.params)
     except OSError as exc:  # a missing/unreadable --params or an unwritable --out or cache
         return _error("fmu build", f"{exc.filename or ''}: {exc.strerror or exc}", 2)
-    except RecursionError:
-        return _error("fmu build", f"{args.params}: nested too deeply to parse", 2)
+    except InputLimitError as exc:  # --params too large, too deep, not a regular file: names it
+        return _error("fmu build", exc, 2)
     except (ValueError, FmuBuildError) as exc:  # bad parameter (named), TOML syntax, no or failing gcc
         where = f"{args.params}: " if args.params is not None and isinstance(exc, ValueError) else ""
         return _error("fmu build", f"{where}{exc}", 2)

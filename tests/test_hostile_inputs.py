@@ -690,3 +690,12 @@ def test_logs_are_appended_without_following_a_planted_symlink(tmp_path):
     with open_append(tmp_path / "new.log") as fh:
         fh.write(b"b\n")
     assert (tmp_path / "new.log").read_bytes() == b"a\nb\n"
+
+
+def test_fmu_build_with_a_fifo_as_params_is_bad_input_not_a_hang(capsys, tmp_path):
+    fifo = tmp_path / "stage.toml"
+    os.mkfifo(fifo)
+    code = main(["fmu", "build", "--params", str(fifo)])
+    err = capsys.readouterr().err
+    assert code == 2 and f"{fifo}" in err and "not a regular file (a FIFO)" in err, err
+    assert err.count(str(fifo)) == 1, err  # the path named once

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import importlib.resources
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from stagehil.axes import AXES
+from stagehil.safefile import load_toml_file
 
 N_AXES = len(AXES)
 
@@ -329,8 +329,6 @@ def parse_stage_params(data: dict[str, Any], source: Path | None = None) -> Stag
 def load_stage_params(path: Path | None = None) -> StageParams:
     """Read and validate ``stage.toml`` (default: the installed ``stagehil.stage_fmu/stage.toml``)."""
     p = Path(path) if path is not None else default_params_path()
-    with p.open("rb") as f:
-        data = tomllib.load(f)
-    return parse_stage_params(data, source=p.resolve())
+    return parse_stage_params(load_toml_file(p), source=p.resolve())
 
 
