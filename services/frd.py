@@ -35,6 +35,7 @@ from stagehil.datafile import (
 
 LAYOUT = FileLayout("response", "outputs", "inputs", csv_sep="/", dims="(n_f, n_y, n_u)")
 _MATCH_RTOL = 1e-9
+LOW_T_TOL = 0.05  # FRD.low_line_t_deviation below which G is extrapolated below the lowest line
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,22 @@ class FRD:
         return interpolate_response(
             self.freq_hz, self.response, np.asarray(freq_hz, dtype=float), self.source
         )
+
+    # --- below the lowest line ------------------------------------------------------------------
+
+    def low_line_t_deviation(self) -> float:
+        """``||T - I||_2`` at the lowest line (``T = (I + G)^-1 G``): below ``LOW_T_TOL`` the loop
+        shows integral action there and :meth:`extrapolate_below` may continue it towards DC."""
+        g0 = self.response[0]
+        eye = np.eye(g0.shape[0])
+        return float(np.linalg.norm(np.linalg.solve(eye + g0, g0) - eye, 2))
+
+    def extrapolate_below(self, freq_hz: np.ndarray) -> np.ndarray:
+        """``G`` below the lowest line as ``G(f_min) (f_min / f)^2`` (a loop gain rising at least that
+        fast towards DC, so ``T`` no further from ``I`` than at ``f_min``): (n_q, n_y, n_u) for
+        ``freq_hz`` (n_q,) Hz, each > 0."""
+        f = np.asarray(freq_hz, dtype=float)
+        return self.response[0][None] * ((self.freq_hz[0] / f) ** 2)[:, None, None]
 
     # --- python-control interop (optional: python-control is not a dependency) -------------
 

@@ -36,7 +36,7 @@ from stagehil.design.resonances import inverse_disturbance_spectrum, select_reso
 from stagehil.design.stability import StabilityCertificate, certify_response, unresolved_intervals, worst_of
 from stagehil.design.timedomain import ScanPredictor, ScanRecord, TimeDomainPrediction
 from stagehil.filters import FilterBank, Resonance, resonant_basis
-from stagehil.frd import FRD, interpolate_response
+from stagehil.frd import FRD, LOW_T_TOL, interpolate_response
 from stagehil.spectra import Spectra, pair
 
 RESULT_FORMAT = formats.DESIGN
@@ -267,25 +267,21 @@ def check_grid(
 
 
 LOW_EXTENSION_DECADES = 3.0
-LOW_EXTENSION_T_TOL = 0.05
 
 
 def low_frequency_extension(frd: FRD, points: int = 200) -> tuple[np.ndarray, np.ndarray] | None:
     """``(freq_hz, G)`` below the lowest measured line, or None if the data does not justify it.
 
     A motion loop with integral action has ``T -> I`` towards DC. If the FRD's lowest line already
-    shows it (``||T - I||_2 < LOW_EXTENSION_T_TOL``), ``G`` is extrapolated over three decades as
-    ``G(f_min) (f_min / f)^2`` (a loop gain rising at least that fast, i.e. ``T`` no further from
-    ``I`` than at ``f_min``), so the certificate can follow ``det(I + T(F - I)) ~ det F`` down to
-    where ``F = I``. Typical use: a measured FRD starting at its multisine's first line (0.5 Hz).
+    shows it (``||T - I||_2 < LOW_T_TOL``, ``FRD.low_line_t_deviation``), ``G`` is extrapolated over
+    three decades by ``FRD.extrapolate_below``, so the certificate can follow
+    ``det(I + T(F - I)) ~ det F`` down to where ``F = I``. Typical use: a measured FRD starting at
+    its multisine's first line (0.5 Hz).
     """
-    g0 = frd.response[0]
-    n = g0.shape[0]
-    T0 = np.linalg.solve(np.eye(n) + g0, g0)
-    if np.linalg.norm(T0 - np.eye(n), 2) >= LOW_EXTENSION_T_TOL or frd.freq_hz[0] <= 0:
+    if frd.low_line_t_deviation() >= LOW_T_TOL or frd.freq_hz[0] <= 0:
         return None
     f = np.logspace(np.log10(frd.freq_hz[0]) - LOW_EXTENSION_DECADES, np.log10(frd.freq_hz[0]), points)[:-1]
-    return f, g0[None, :, :] * ((frd.freq_hz[0] / f) ** 2)[:, None, None]
+    return f, frd.extrapolate_below(f)
 
 
 def certify_bank(
@@ -299,10 +295,7 @@ def certify_bank(
     resonances = [r for res in bank.filters.values() for r in res]
     for i, frd in enumerate(frds):
         low = low_frequency_extension(frd)
-        extend = None
-        if low is not None:
-            f0, g0 = frd.freq_hz[0], frd.response[0]
-            extend = (float(low[0][0]), lambda f, f0=f0, g0=g0: g0[None] * ((f0 / f) ** 2)[:, None, None])
+        extend = None if low is None else (float(low[0][0]), frd.extrapolate_below)
         cert = certify_response(
             frd.freq_hz,
             frd.response,

@@ -20,10 +20,10 @@ the loop's response is not exactly causal (FRD noise), and its small pre-echo si
 buffer's end whatever the padding.
 ``G`` between FRD lines is interpolated (``FRD.at``); below the lowest line it is extrapolated
 as ``G(f_min) (f_min / f)^2`` when the data shows ``T ~ I`` there (integral action; the same rule
-as the certificate). The equation is solved up to ``max_hz`` (default ``BAND_FACTOR`` times the
-top of the spectra grid, at least 100 Hz, at most the FRD's top); above it ``e1 = e0`` is kept:
-``|T| << 1`` there, and what the filters change above ``max_hz`` reaches the windowed spectra
-only through the rectangular window's far sidelobes.
+as the certificate: ``FRD.extrapolate_below``). The equation is solved up to ``max_hz`` (default
+``BAND_FACTOR`` times the top of the spectra grid, at least 100 Hz, at most the FRD's top); above
+it ``e1 = e0`` is kept: ``|T| << 1`` there, and what the filters change above ``max_hz`` reaches
+the windowed spectra only through the rectangular window's far sidelobes.
 
 The predicted errors are then windowed and transformed exactly like a measurement
 (``ScanRecord.spectra``), and the figure is the normalized Frobenius one of the README
@@ -44,14 +44,13 @@ from stagehil.datafile import DataError, read_arrays
 from stagehil.design.metrics import fro_integral, scaling
 from stagehil.discrete import DiscreteFilterBank, discretize
 from stagehil.filters import FilterBank
-from stagehil.frd import FRD
+from stagehil.frd import FRD, LOW_T_TOL
 from stagehil.measure.spectra import DETRENDS, scan_spectra, scan_windows
 from stagehil.spectra import Spectra
 
 TAIL_RTOL = 1e-3  # the padded tail's end relative to the in-window RMS of the predicted error, per axis
 MAX_PAD_S = 640.0  # give up (a mode too slow to predict, or an unstable loop) beyond this padding
 BAND_FACTOR = 10.0  # the loop equation is solved up to BAND_FACTOR x the spectra grid's top (>= 100 Hz)
-LOW_T_TOL = 0.05  # ||T - I|| at the lowest FRD line below which G is extrapolated as f^-2
 RECORD_KEYS = (
     "scan_rate_hz",
     "scan_t0_s",
@@ -232,15 +231,13 @@ class LoopModel:
 
     def _columns_of_T(self, f: np.ndarray, chunk: int = 8192) -> np.ndarray:
         frd, n_y = self.frd, self.frd.response.shape[1]
-        g0 = frd.response[0]
-        T0 = np.linalg.solve(np.eye(n_y) + g0, g0)
-        low_ok = np.linalg.norm(T0 - np.eye(n_y), 2) < LOW_T_TOL
         below = f < frd.freq_hz[0]
-        if below.any() and not low_ok:
+        dev = frd.low_line_t_deviation() if below.any() else 0.0
+        if not dev < LOW_T_TOL:
             raise DataError(
                 f"{frd.source}: the scan record has DFT bins below the lowest FRD line "
                 f"({frd.freq_hz[0]} Hz) and the FRD does not show T ~ I there (||T - I|| = "
-                f"{np.linalg.norm(T0 - np.eye(n_y), 2):.3g}): measure the FRD lower"
+                f"{dev:.3g}): measure the FRD lower"
             )
         out = np.empty((f.size, n_y, len(self.cols)), dtype=np.complex128)
         eye = np.eye(n_y)
@@ -248,7 +245,7 @@ class LoopModel:
             fc = f[s : s + chunk]
             G = np.empty((fc.size, n_y, n_y), dtype=np.complex128)
             lo = fc < frd.freq_hz[0]
-            G[lo] = g0[None] * ((frd.freq_hz[0] / fc[lo]) ** 2)[:, None, None]
+            G[lo] = frd.extrapolate_below(fc[lo])
             G[~lo] = frd.at(fc[~lo])
             out[s : s + fc.size] = np.linalg.solve(eye + G, G[:, :, self.cols])
         return out
