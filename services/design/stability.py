@@ -355,13 +355,15 @@ def _loop_det(G: np.ndarray, Fd: np.ndarray, det_ig: np.ndarray) -> np.ndarray:
         return np.linalg.det(eye + G * Fd[:, None, :]) / det_ig
 
 
-def _check_options(**opts: float) -> None:
+def _options(**opts: float) -> dict[str, float]:
+    """The certificate's options (name -> value) once each is checked (ValueError naming a bad one)."""
     for name, val in opts.items():
         if name == "min_distance_tol":
             if not (math.isfinite(val) and val >= 0):
                 raise ValueError(f"min_distance_tol must be >= 0 and finite, got {val}")
         elif not (math.isfinite(val) and val > 0):
             raise ValueError(f"{name} must be a positive finite number, got {val}")
+    return opts
 
 
 @dataclass(frozen=True)
@@ -415,9 +417,10 @@ def certify(
     f = _validate_freq(freq_hz, n_f)
     Fd = _validate_F(F, n_f, n)
     names = _axis_names(axes, n)
-    opts = dict(t_small=t_small, end_tol=end_tol, max_phase_step=max_phase_step)
-    _check_options(
-        **opts,
+    opts = _options(
+        t_small=t_small,
+        end_tol=end_tol,
+        max_phase_step=max_phase_step,
         min_distance_tol=min_distance_tol,
         data_phase_step=data_phase_step,
         peak_factor=peak_factor,
@@ -425,9 +428,7 @@ def certify(
     )
     lines = np.arange(n_f)
     unresolved = unresolved_intervals(f, G, names, data_phase_step=data_phase_step)
-    return _assess(
-        f, G, Fd, names, lines, unresolved, None, 0, opts, min_distance_tol, peak_factor, t_max, ()
-    )
+    return _assess(f, G, Fd, names, lines, unresolved, None, 0, opts, ())
 
 
 def certify_response(
@@ -468,9 +469,10 @@ def certify_response(
     n_l, n, _ = G.shape
     lines_hz = _validate_freq(freq_hz, n_l)
     names = _axis_names(axes, n)
-    opts = dict(t_small=t_small, end_tol=end_tol, max_phase_step=max_phase_step)
-    _check_options(
-        **opts,
+    opts = _options(
+        t_small=t_small,
+        end_tol=end_tol,
+        max_phase_step=max_phase_step,
         min_distance_tol=min_distance_tol,
         data_phase_step=data_phase_step,
         peak_factor=peak_factor,
@@ -584,9 +586,6 @@ def certify_response(
         probes,
         added,
         opts,
-        min_distance_tol,
-        peak_factor,
-        t_max,
         () if lo_model is None else (f"G extrapolated below {_fmt_hz(lines_hz[0])}, where T ~ I",),
         d_alt=d_alt,
         d=d,
@@ -614,9 +613,6 @@ def _assess(
     probes: dict[int, float] | None,
     refined: int,
     opts: dict[str, float],
-    min_distance_tol: float,
-    peak_factor: float,
-    t_max: float,
     notes: tuple[str, ...],
     d_alt: np.ndarray | None = None,
     d: np.ndarray | None = None,
@@ -624,7 +620,9 @@ def _assess(
 ) -> StabilityCertificate:
     """The verdict and its numbers on the final grid ``f`` (``line_idx``: grid indices of the lines;
     ``d_alt``: ``det`` with a second interpolant of ``G``, whose distance is the uncertainty; ``d``
-    and ``det_ig``: ``det(I + T(F - I))`` and ``det(I + G)`` on ``f`` if already computed)."""
+    and ``det_ig``: ``det(I + T(F - I))`` and ``det(I + G)`` on ``f`` if already computed; ``opts``: the
+    checked options of :func:`certify`)."""
+    min_distance_tol, peak_factor, t_max = opts["min_distance_tol"], opts["peak_factor"], opts["t_max"]
     n = G.shape[1]
     band = (float(f[0]), float(f[-1]))
     # SISO sensitivity peaks: max_w |1 / (1 + G_kk F_k)|
