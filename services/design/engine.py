@@ -58,6 +58,7 @@ class DesignResult:
     constraints: dict[str, dict] = field(default_factory=dict)
     prediction: dict | None = None  # "prediction" of result.json: steady-state and time-domain figures
     frd_digest: str = ""  # formats.frd_digest of the FRDs the banks were certified on
+    projected: FilterBank | None = None  # the infeasible initial bank projected onto the feasible set
 
     @property
     def ok(self) -> bool:
@@ -67,25 +68,11 @@ class DesignResult:
         """Table-I-style comparison (per-axis RMS and normalized Frobenius figure)."""
         return comparison_table(self.metrics, self.axes, unit_scale=unit_scale)
 
-    @property
-    def projected(self) -> FilterBank | None:
-        """The infeasible initial bank projected onto the feasible set (None if it was feasible)."""
-        proj = self.ccp.projection
-        if proj is None:
-            return None
-        bank = self.initial
-        start = 0
-        for axis in bank.axes:
-            size = 2 * bank.n_resonances(axis)
-            bank = bank.with_rho(axis, proj.rho[start : start + size])
-            start += size
-        return bank
-
     def _projection_json(self) -> dict | None:
         proj = self.ccp.projection
         if proj is None:
             return None
-        assert self.projected is not None
+        assert self.projected is not None  # set by design() with the projection
         return {
             "violation": proj.violation,
             "max_deviation": proj.max_deviation,
@@ -508,8 +495,9 @@ def design(
         "without": prep.evaluate(None, axes),
         "initial": prep.evaluate(prep.initial, axes),
     }
-    if result.projection is not None:
-        metrics["projected"] = prep.evaluate(prep.bank(result.projection.rho), axes)
+    projected = None if result.projection is None else prep.bank(result.projection.rho)
+    if projected is not None:
+        metrics["projected"] = prep.evaluate(projected, axes)
     metrics["optimized"] = prep.evaluate(optimized, axes)
     stability = {"initial": certify(prep.initial), "optimized": cert_opt}
     constraints = {
@@ -543,4 +531,5 @@ def design(
         constraints,
         prediction,
         formats.frd_digest(frds),
+        projected,
     )
