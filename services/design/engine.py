@@ -8,6 +8,7 @@ filters (robust design).
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -479,7 +480,8 @@ def design(
     optimized = prep.bank(result.rho)
     unresolved = [unresolved_intervals(frd.freq_hz, frd.response, frd.axes) for frd in frds]
 
-    def certify(bank: FilterBank) -> StabilityCertificate:
+    @functools.cache  # a bank is certified once: the last iterate, the initial filters and no filter
+    def certify(bank: FilterBank) -> StabilityCertificate:  # recur among the acceptance's candidates
         return certify_bank(frds, bank, unresolved)
 
     cert_opt = certify(optimized)
