@@ -214,12 +214,11 @@ class DesignProblem:
         for loop in self.loops:
             z = self.z(loop, rho)
             name = self.axes[loop.axis].name
-            base = 1.0 + loop.g
             checks = [
                 ("gain |1 + G F| >= |w_s|", np.abs(z) - loop.ws, loop.ws, "|w_s|"),
                 (
                     "phase Re(conj(1 + G)(1 + G F)) >= 0",
-                    np.real(np.conj(base) * z) / np.abs(base),
+                    np.real(np.conj(loop.z0) * z) / np.abs(loop.z0),
                     np.ones_like(loop.ws),
                     None,
                 ),
@@ -255,7 +254,7 @@ class DesignProblem:
         z = self.z(loop, rho)
         out = {
             "gain": loop.ws / np.maximum(np.abs(z), 1e-300),
-            "phase": np.abs(np.angle(z / (1.0 + loop.g))) / (0.5 * math.pi),
+            "phase": np.abs(np.angle(z / loop.z0)) / (0.5 * math.pi),
         }
         if loop.wu is not None:
             out["v_u"] = np.abs(z) / loop.wu
