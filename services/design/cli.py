@@ -102,8 +102,9 @@ def run_design(
     except MemoryError:
         print("stagehil design: error: out of memory (the input data is too large)", file=sys.stderr)
         return 2
+    data = result.to_json()
     try:
-        write_json_atomic(out, {**result.to_json(), "provenance": design_provenance(frd_paths, spectra_path)})
+        write_json_atomic(out, {**data, "provenance": design_provenance(frd_paths, spectra_path)})
     except OSError as exc:
         print(f"stagehil design: error: {out}: could not write the result ({exc})", file=sys.stderr)
         return 1
@@ -128,9 +129,7 @@ def run_design(
         from stagehil.viz.report import ReportInputs, write_report
 
         cfg = result.config
-        report_inputs = ReportInputs(
-            result.to_json(), frds[0], spectra, v_s=cfg.v_s, v_u=cfg.v_u, scaling=cfg.scaling
-        )
+        report_inputs = ReportInputs(data, frds[0], spectra, v_s=cfg.v_s, v_u=cfg.v_u, scaling=cfg.scaling)
         try:
             written = write_report(report_dir, report_inputs)
         except (OSError, ValueError) as exc:
