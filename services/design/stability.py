@@ -518,10 +518,10 @@ def certify_response(
         Gf[~is_line] = G_of(f[~is_line])
     Fd = F_of(f)
 
-    def G_alt(q: np.ndarray) -> np.ndarray:
-        """A second interpolant (linear in real/imaginary parts): its distance to the first one is
-        the interpolation uncertainty estimate (0 on lines and below the band)."""
-        out = G_of(q)
+    def G_alt(q: np.ndarray, Gq: np.ndarray) -> np.ndarray:
+        """A second interpolant (linear in real/imaginary parts) at ``q`` beside ``Gq = G_of(q)``: its
+        distance to ``Gq`` is the interpolation uncertainty estimate (0 on lines and below the band)."""
+        out = Gq.copy()
         inband = q >= lines_hz[0]
         if inband.any():
             qi = q[inband]
@@ -532,7 +532,7 @@ def certify_response(
 
     Ga = Gf.copy()
     if (~is_line).any():
-        Ga[~is_line] = G_alt(f[~is_line])
+        Ga[~is_line] = G_alt(f[~is_line], Gf[~is_line])
     if unresolved is None:
         unresolved = unresolved_intervals(lines_hz, G, names, data_phase_step=data_phase_step)
     bad_lines = np.array(sorted(unresolved), dtype=int)
@@ -562,7 +562,7 @@ def certify_response(
         det_ig = np.concatenate([det_ig, dig_m])[order]
         Gf = np.concatenate([Gf, G_m])[order]
         Fd = np.concatenate([Fd, F_m])[order]
-        Ga = np.concatenate([Ga, G_alt(mids)])[order]
+        Ga = np.concatenate([Ga, G_alt(mids, G_m)])[order]
         is_line = np.concatenate([is_line, np.zeros(mids.size, dtype=bool)])[order]
         added += mids.size
     line_idx = np.flatnonzero(is_line)
