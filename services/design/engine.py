@@ -32,6 +32,7 @@ from stagehil.design.ccp import (
 )
 from stagehil.design.config import ConfigError, DesignConfig
 from stagehil.design.initial import initial_filters
+from stagehil.design.inputs import possibly_singular
 from stagehil.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
 from stagehil.design.resonances import inverse_disturbance_spectrum, select_resonances
 from stagehil.design.stability import StabilityCertificate, certify_response, unresolved_intervals, worst_of
@@ -139,14 +140,10 @@ def _check_baseline_invertible(
     """Refuse ``G`` (n_f, n, n) where ``I + G`` is singular: ``S0 = (I + G)^-1`` and ``D`` need it.
 
     The 2-norm condition number (an SVD per line) is computed only where the cheap upper bound
-    ``||A||_F ||A^-1||_F`` (``A = I + G``) does not already keep it below half the limit."""
+    ``||A||_F ||A^-1||_F`` (``A = I + G``) does not already keep it below half the limit
+    (``inputs.possibly_singular``)."""
     A = np.eye(G.shape[1]) + G
-    try:
-        with np.errstate(all="ignore"):
-            bound = np.linalg.norm(A, axis=(1, 2)) * np.linalg.norm(np.linalg.inv(A), axis=(1, 2))
-        suspect = np.flatnonzero(~(bound < 0.5 * max_condition))
-    except np.linalg.LinAlgError:  # exactly singular somewhere
-        suspect = np.arange(A.shape[0])
+    suspect = possibly_singular(A, max_condition)
     cond = np.linalg.cond(A[suspect]) if suspect.size else np.empty(0)
     bad = np.flatnonzero(~(cond < max_condition))
     if bad.size:

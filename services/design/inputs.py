@@ -37,6 +37,22 @@ MAX_FRD_VALUES = 2_000_000  # sum over the FRDs of n_f * n_y * n_u (6-DOF: 55k l
 MAX_SPECTRA_CELLS = 200_000  # n_f * n_e of the spectra: the row-l1 LP has a row per cell (~0.5 GB at 6-DOF)
 
 
+def possibly_singular(A: np.ndarray, max_condition: float, min_sigma: float = 0.0) -> np.ndarray:
+    """Indices of the matrices of ``A`` (m, n, n) whose 2-norm condition number may reach
+    ``max_condition`` or whose smallest singular value may fall below ``min_sigma``; every other one is
+    proven within both by the cheap bounds ``cond <= ||A||_F ||A^-1||_F < max_condition / 2`` and
+    ``sigma_min >= 1 / ||A^-1||_F > 2 min_sigma``, so an SVD (the exact values) is needed only here."""
+    try:
+        with np.errstate(all="ignore"):
+            inv_norm = np.linalg.norm(np.linalg.inv(A), axis=(1, 2))
+            ok = np.linalg.norm(A, axis=(1, 2)) * inv_norm < 0.5 * max_condition
+            if min_sigma > 0:
+                ok &= inv_norm < 0.5 / min_sigma
+        return np.flatnonzero(~ok)
+    except np.linalg.LinAlgError:  # exactly singular somewhere
+        return np.arange(A.shape[0])
+
+
 def check_sizes(frds: Sequence[FRD], spectra: Spectra) -> None:
     """Refuse data so large that the design would take minutes and gigabytes: more than
     ``MAX_FRD_VALUES`` FRD values in total, or more than ``MAX_SPECTRA_CELLS`` lines x regions."""
@@ -77,15 +93,19 @@ def check_frd(frd: FRD) -> None:
             f"{frd.inputs[j]}): |G| = {mag[k, i, j]:.3g} > {MAX_LOOP_GAIN:g}; G is the dimensionless "
             f"loop gain e -> y and the design would overflow"
         )
+    A = np.eye(len(frd.outputs)) + frd.response
+    suspect = possibly_singular(A, MAX_CONDITION, MIN_RETURN_DIFFERENCE)
+    if suspect.size == 0:
+        return
     with np.errstate(all="ignore"):
-        sv = np.linalg.svd(np.eye(len(frd.outputs)) + frd.response, compute_uv=False)  # (n_f, n)
+        sv = np.linalg.svd(A[suspect], compute_uv=False)  # (n_suspect, n)
         cond = sv[:, 0] / sv[:, -1]
     bad = np.flatnonzero(~((cond < MAX_CONDITION) & (sv[:, -1] >= MIN_RETURN_DIFFERENCE)))
     if bad.size:
-        k = int(bad[0])
+        i, k = int(bad[0]), int(suspect[bad[0]])
         raise DataError(
             f"{frd.source}: 'response' line {k} ({frd.freq_hz[k]} Hz): I + G is singular (condition "
-            f"number {cond[k]:.3g}, limit {MAX_CONDITION:g}; smallest singular value {sv[k, -1]:.3g}, "
+            f"number {cond[i]:.3g}, limit {MAX_CONDITION:g}; smallest singular value {sv[i, -1]:.3g}, "
             f"limit {MIN_RETURN_DIFFERENCE:g}); the baseline loop must be stable with S0 = (I + G)^-1 "
             f"finite on every line"
         )
