@@ -8,6 +8,7 @@ filters (robust design).
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -31,12 +32,13 @@ from stagehil.design.ccp import (
 )
 from stagehil.design.config import ConfigError, DesignConfig
 from stagehil.design.initial import initial_filters
+from stagehil.design.inputs import possibly_singular
 from stagehil.design.metrics import Evaluation, comparison_table, disturbance, evaluate, scaling
 from stagehil.design.resonances import inverse_disturbance_spectrum, select_resonances
 from stagehil.design.stability import StabilityCertificate, certify_response, unresolved_intervals, worst_of
 from stagehil.design.timedomain import ScanPredictor, ScanRecord, TimeDomainPrediction
 from stagehil.filters import FilterBank, Resonance, resonant_basis
-from stagehil.frd import FRD, interpolate_response
+from stagehil.frd import FRD, LOW_T_TOL, interpolate_response
 from stagehil.spectra import Spectra, pair
 
 RESULT_FORMAT = formats.DESIGN
@@ -58,6 +60,7 @@ class DesignResult:
     constraints: dict[str, dict] = field(default_factory=dict)
     prediction: dict | None = None  # "prediction" of result.json: steady-state and time-domain figures
     frd_digest: str = ""  # formats.frd_digest of the FRDs the banks were certified on
+    projected: FilterBank | None = None  # the infeasible initial bank projected onto the feasible set
 
     @property
     def ok(self) -> bool:
@@ -67,25 +70,11 @@ class DesignResult:
         """Table-I-style comparison (per-axis RMS and normalized Frobenius figure)."""
         return comparison_table(self.metrics, self.axes, unit_scale=unit_scale)
 
-    @property
-    def projected(self) -> FilterBank | None:
-        """The infeasible initial bank projected onto the feasible set (None if it was feasible)."""
-        proj = self.ccp.projection
-        if proj is None:
-            return None
-        bank = self.initial
-        start = 0
-        for axis in bank.axes:
-            size = 2 * bank.n_resonances(axis)
-            bank = bank.with_rho(axis, proj.rho[start : start + size])
-            start += size
-        return bank
-
     def _projection_json(self) -> dict | None:
         proj = self.ccp.projection
         if proj is None:
             return None
-        assert self.projected is not None
+        assert self.projected is not None  # set by design() with the projection
         return {
             "violation": proj.violation,
             "max_deviation": proj.max_deviation,
@@ -151,14 +140,10 @@ def _check_baseline_invertible(
     """Refuse ``G`` (n_f, n, n) where ``I + G`` is singular: ``S0 = (I + G)^-1`` and ``D`` need it.
 
     The 2-norm condition number (an SVD per line) is computed only where the cheap upper bound
-    ``||A||_F ||A^-1||_F`` (``A = I + G``) does not already keep it below half the limit."""
+    ``||A||_F ||A^-1||_F`` (``A = I + G``) does not already keep it below half the limit
+    (``inputs.possibly_singular``)."""
     A = np.eye(G.shape[1]) + G
-    try:
-        with np.errstate(all="ignore"):
-            bound = np.linalg.norm(A, axis=(1, 2)) * np.linalg.norm(np.linalg.inv(A), axis=(1, 2))
-        suspect = np.flatnonzero(~(bound < 0.5 * max_condition))
-    except np.linalg.LinAlgError:  # exactly singular somewhere
-        suspect = np.arange(A.shape[0])
+    suspect = possibly_singular(A, max_condition)
     cond = np.linalg.cond(A[suspect]) if suspect.size else np.empty(0)
     bad = np.flatnonzero(~(cond < max_condition))
     if bad.size:
@@ -267,25 +252,21 @@ def check_grid(
 
 
 LOW_EXTENSION_DECADES = 3.0
-LOW_EXTENSION_T_TOL = 0.05
 
 
 def low_frequency_extension(frd: FRD, points: int = 200) -> tuple[np.ndarray, np.ndarray] | None:
     """``(freq_hz, G)`` below the lowest measured line, or None if the data does not justify it.
 
     A motion loop with integral action has ``T -> I`` towards DC. If the FRD's lowest line already
-    shows it (``||T - I||_2 < LOW_EXTENSION_T_TOL``), ``G`` is extrapolated over three decades as
-    ``G(f_min) (f_min / f)^2`` (a loop gain rising at least that fast, i.e. ``T`` no further from
-    ``I`` than at ``f_min``), so the certificate can follow ``det(I + T(F - I)) ~ det F`` down to
-    where ``F = I``. Typical use: a measured FRD starting at its multisine's first line (0.5 Hz).
+    shows it (``||T - I||_2 < LOW_T_TOL``, ``FRD.low_line_t_deviation``), ``G`` is extrapolated over
+    three decades by ``FRD.extrapolate_below``, so the certificate can follow
+    ``det(I + T(F - I)) ~ det F`` down to where ``F = I``. Typical use: a measured FRD starting at
+    its multisine's first line (0.5 Hz).
     """
-    g0 = frd.response[0]
-    n = g0.shape[0]
-    T0 = np.linalg.solve(np.eye(n) + g0, g0)
-    if np.linalg.norm(T0 - np.eye(n), 2) >= LOW_EXTENSION_T_TOL or frd.freq_hz[0] <= 0:
+    if frd.low_line_t_deviation() >= LOW_T_TOL or frd.freq_hz[0] <= 0:
         return None
     f = np.logspace(np.log10(frd.freq_hz[0]) - LOW_EXTENSION_DECADES, np.log10(frd.freq_hz[0]), points)[:-1]
-    return f, g0[None, :, :] * ((frd.freq_hz[0] / f) ** 2)[:, None, None]
+    return f, frd.extrapolate_below(f)
 
 
 def certify_bank(
@@ -299,10 +280,7 @@ def certify_bank(
     resonances = [r for res in bank.filters.values() for r in res]
     for i, frd in enumerate(frds):
         low = low_frequency_extension(frd)
-        extend = None
-        if low is not None:
-            f0, g0 = frd.freq_hz[0], frd.response[0]
-            extend = (float(low[0][0]), lambda f, f0=f0, g0=g0: g0[None] * ((f0 / f) ** 2)[:, None, None])
+        extend = None if low is None else (float(low[0][0]), frd.extrapolate_below)
         cert = certify_response(
             frd.freq_hz,
             frd.response,
@@ -499,7 +477,8 @@ def design(
     optimized = prep.bank(result.rho)
     unresolved = [unresolved_intervals(frd.freq_hz, frd.response, frd.axes) for frd in frds]
 
-    def certify(bank: FilterBank) -> StabilityCertificate:
+    @functools.cache  # a bank is certified once: the last iterate, the initial filters and no filter
+    def certify(bank: FilterBank) -> StabilityCertificate:  # recur among the acceptance's candidates
         return certify_bank(frds, bank, unresolved)
 
     cert_opt = certify(optimized)
@@ -515,8 +494,9 @@ def design(
         "without": prep.evaluate(None, axes),
         "initial": prep.evaluate(prep.initial, axes),
     }
-    if result.projection is not None:
-        metrics["projected"] = prep.evaluate(prep.bank(result.projection.rho), axes)
+    projected = None if result.projection is None else prep.bank(result.projection.rho)
+    if projected is not None:
+        metrics["projected"] = prep.evaluate(projected, axes)
     metrics["optimized"] = prep.evaluate(optimized, axes)
     stability = {"initial": certify(prep.initial), "optimized": cert_opt}
     constraints = {
@@ -550,4 +530,5 @@ def design(
         constraints,
         prediction,
         formats.frd_digest(frds),
+        projected,
     )

@@ -355,13 +355,15 @@ def _loop_det(G: np.ndarray, Fd: np.ndarray, det_ig: np.ndarray) -> np.ndarray:
         return np.linalg.det(eye + G * Fd[:, None, :]) / det_ig
 
 
-def _check_options(**opts: float) -> None:
+def _options(**opts: float) -> dict[str, float]:
+    """The certificate's options (name -> value) once each is checked (ValueError naming a bad one)."""
     for name, val in opts.items():
         if name == "min_distance_tol":
             if not (math.isfinite(val) and val >= 0):
                 raise ValueError(f"min_distance_tol must be >= 0 and finite, got {val}")
         elif not (math.isfinite(val) and val > 0):
             raise ValueError(f"{name} must be a positive finite number, got {val}")
+    return opts
 
 
 @dataclass(frozen=True)
@@ -415,9 +417,10 @@ def certify(
     f = _validate_freq(freq_hz, n_f)
     Fd = _validate_F(F, n_f, n)
     names = _axis_names(axes, n)
-    opts = dict(t_small=t_small, end_tol=end_tol, max_phase_step=max_phase_step)
-    _check_options(
-        **opts,
+    opts = _options(
+        t_small=t_small,
+        end_tol=end_tol,
+        max_phase_step=max_phase_step,
         min_distance_tol=min_distance_tol,
         data_phase_step=data_phase_step,
         peak_factor=peak_factor,
@@ -425,9 +428,7 @@ def certify(
     )
     lines = np.arange(n_f)
     unresolved = unresolved_intervals(f, G, names, data_phase_step=data_phase_step)
-    return _assess(
-        f, G, Fd, names, lines, unresolved, None, 0, opts, min_distance_tol, peak_factor, t_max, ()
-    )
+    return _assess(f, G, Fd, names, lines, unresolved, None, 0, opts, ())
 
 
 def certify_response(
@@ -468,9 +469,10 @@ def certify_response(
     n_l, n, _ = G.shape
     lines_hz = _validate_freq(freq_hz, n_l)
     names = _axis_names(axes, n)
-    opts = dict(t_small=t_small, end_tol=end_tol, max_phase_step=max_phase_step)
-    _check_options(
-        **opts,
+    opts = _options(
+        t_small=t_small,
+        end_tol=end_tol,
+        max_phase_step=max_phase_step,
         min_distance_tol=min_distance_tol,
         data_phase_step=data_phase_step,
         peak_factor=peak_factor,
@@ -516,10 +518,10 @@ def certify_response(
         Gf[~is_line] = G_of(f[~is_line])
     Fd = F_of(f)
 
-    def G_alt(q: np.ndarray) -> np.ndarray:
-        """A second interpolant (linear in real/imaginary parts): its distance to the first one is
-        the interpolation uncertainty estimate (0 on lines and below the band)."""
-        out = G_of(q)
+    def G_alt(q: np.ndarray, Gq: np.ndarray) -> np.ndarray:
+        """A second interpolant (linear in real/imaginary parts) at ``q`` beside ``Gq = G_of(q)``: its
+        distance to ``Gq`` is the interpolation uncertainty estimate (0 on lines and below the band)."""
+        out = Gq.copy()
         inband = q >= lines_hz[0]
         if inband.any():
             qi = q[inband]
@@ -530,7 +532,7 @@ def certify_response(
 
     Ga = Gf.copy()
     if (~is_line).any():
-        Ga[~is_line] = G_alt(f[~is_line])
+        Ga[~is_line] = G_alt(f[~is_line], Gf[~is_line])
     if unresolved is None:
         unresolved = unresolved_intervals(lines_hz, G, names, data_phase_step=data_phase_step)
     bad_lines = np.array(sorted(unresolved), dtype=int)
@@ -560,7 +562,7 @@ def certify_response(
         det_ig = np.concatenate([det_ig, dig_m])[order]
         Gf = np.concatenate([Gf, G_m])[order]
         Fd = np.concatenate([Fd, F_m])[order]
-        Ga = np.concatenate([Ga, G_alt(mids)])[order]
+        Ga = np.concatenate([Ga, G_alt(mids, G_m)])[order]
         is_line = np.concatenate([is_line, np.zeros(mids.size, dtype=bool)])[order]
         added += mids.size
     line_idx = np.flatnonzero(is_line)
@@ -584,9 +586,6 @@ def certify_response(
         probes,
         added,
         opts,
-        min_distance_tol,
-        peak_factor,
-        t_max,
         () if lo_model is None else (f"G extrapolated below {_fmt_hz(lines_hz[0])}, where T ~ I",),
         d_alt=d_alt,
         d=d,
@@ -614,9 +613,6 @@ def _assess(
     probes: dict[int, float] | None,
     refined: int,
     opts: dict[str, float],
-    min_distance_tol: float,
-    peak_factor: float,
-    t_max: float,
     notes: tuple[str, ...],
     d_alt: np.ndarray | None = None,
     d: np.ndarray | None = None,
@@ -624,7 +620,9 @@ def _assess(
 ) -> StabilityCertificate:
     """The verdict and its numbers on the final grid ``f`` (``line_idx``: grid indices of the lines;
     ``d_alt``: ``det`` with a second interpolant of ``G``, whose distance is the uncertainty; ``d``
-    and ``det_ig``: ``det(I + T(F - I))`` and ``det(I + G)`` on ``f`` if already computed)."""
+    and ``det_ig``: ``det(I + T(F - I))`` and ``det(I + G)`` on ``f`` if already computed; ``opts``: the
+    checked options of :func:`certify`)."""
+    min_distance_tol, peak_factor, t_max = opts["min_distance_tol"], opts["peak_factor"], opts["t_max"]
     n = G.shape[1]
     band = (float(f[0]), float(f[-1]))
     # SISO sensitivity peaks: max_w |1 / (1 + G_kk F_k)|
